@@ -1,0 +1,38 @@
+# Two entry points for a fresh clone: `make demo` and `make test`.
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: setup demo test lint bench clean
+
+setup: $(STAMP)
+
+$(STAMP): pyproject.toml
+	@# Open3D's wheel links against libusb-1.0, which slim images lack.
+	@if ! ldconfig -p 2>/dev/null | grep -q libusb-1.0; then \
+	  echo "installing libusb-1.0-0 (needed by open3d)"; \
+	  (apt-get update -qq && apt-get install -y -qq libusb-1.0-0) || \
+	  echo "warning: could not install libusb-1.0-0; open3d may fail to import"; \
+	fi
+	test -d $(VENV) || $(PY) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	@# torch first, pinned: the CPU build lies on this disk; an unpinned torch pulls a CUDA build.
+	$(BIN)/pip install -q torch==2.13.0
+	$(BIN)/pip install -q -e '.[dev,ray,torch]'
+	touch $(STAMP)
+
+demo: setup
+	$(BIN)/datagen demo .demo-workspace
+
+test: setup
+	$(BIN)/python -m pytest tests
+
+lint: setup
+	$(BIN)/ruff check .
+
+bench: setup
+	$(BIN)/python benchmarks/bench_ingest.py
+
+clean:
+	rm -rf $(VENV) .demo-workspace

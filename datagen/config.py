@@ -1,0 +1,170 @@
+"""Workspace configuration: one pydantic model per section, written to ``datagen.toml`` with comments.
+
+Stages register their section (``register_section``); ``datagen init`` writes every section with its
+defaults and a comment per key; ``--set section.key=value`` overrides a value for one run. A stage's
+config hash is the hash of its section, so changing a key reruns exactly the stages that read it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import tomlkit
+from pydantic import BaseModel, Field, ValidationError
+
+SECTIONS: dict[str, type[BaseModel]] = {}
+CONFIG_FILE = "datagen.toml"
+
+
+class ConfigError(ValueError):
+    """A config file or override that does not validate."""
+
+
+def register_section(name: str, model: type[BaseModel]) -> type[BaseModel]:
+    existing = SECTIONS.get(name)
+    if existing is not None and existing is not model:
+        raise ValueError(f"config section {name!r} registered twice ({existing.__name__}, {model.__name__})")
+    SECTIONS[name] = model
+    return model
+
+
+class WorkspaceConfig(BaseModel):
+    seed: int = Field(0, description="seed of every random choice; each row's generator is seeded from (seed, row id)")
+    shard_size: int = Field(64, gt=0, description="images per shard, fixed at ingest time")
+    workers: int = Field(0, ge=0, description="worker processes of the local executor; 0 = number of cores")
+    executor: str = Field("local", description="local | ray")
+    ray_address: str = Field("", description="address of a running Ray cluster; empty starts a local one")
+    plugins: list[str] = Field(["stages"], description="modules imported to register stages")
+
+
+class IngestConfig(BaseModel):
+    verify_images: str = Field(
+        "header", description="full (decode every image) | header (read size from the header) | none"
+    )
+    link_iou: float = Field(0.7, description="2D IoU at which two sources' boxes of one category are one object")
+
+
+register_section("workspace", WorkspaceConfig)
+register_section("ingest", IngestConfig)
+
+
+def load_plugins(modules: list[str] | None = None) -> None:
+    """Import the modules that register stages and their config sections."""
+    import importlib
+
+    for m in modules or ["stages"]:
+        importlib.import_module(m)
+
+
+def _parse_value(text: str) -> Any:
+    try:
+        return tomlkit.parse(f"v = {text}")["v"].unwrap()
+    except Exception:
+        return text
+
+
+def parse_overrides(items: list[str] | None, check: bool = True) -> dict[str, dict[str, Any]]:
+    """``["translate.grid_steps=5", ...]`` -> {"translate": {"grid_steps": 5}}. Values are TOML literals,
+    falling back to plain strings. ``check`` rejects unknown sections and keys."""
+    out: dict[str, dict[str, Any]] = {}
+    for item in items or []:
+        if "=" not in item or "." not in item.split("=", 1)[0]:
+            raise ConfigError(f"--set expects section.key=value, got {item!r}")
+        key, value = item.split("=", 1)
+        section, name = key.strip().split(".", 1)
+        if check and section not in SECTIONS:
+            raise ConfigError(f"--set {item!r}: unknown section {section!r}; sections: {sorted(SECTIONS)}")
+        if check and name not in SECTIONS[section].model_fields:
+            known = sorted(SECTIONS[section].model_fields)
+            raise ConfigError(f"--set {item!r}: unknown key {name!r} in [{section}]; keys: {known}")
+        out.setdefault(section, {})[name] = _parse_value(value.strip())
+    return out
+
+
+class Config:
+    """The effective configuration: every registered section, validated."""
+
+    def __init__(self, sections: dict[str, BaseModel]):
+        self.sections = sections
+
+    def __getitem__(self, name: str) -> BaseModel:
+        return self.sections[name]
+
+    @property
+    def workspace(self) -> WorkspaceConfig:
+        return self.sections["workspace"]  # type: ignore[return-value]
+
+    def to_dict(self) -> dict[str, dict[str, Any]]:
+        return {k: v.model_dump(mode="json") for k, v in self.sections.items()}
+
+    def section_hash(self, name: str) -> str:
+        payload = json.dumps(self.sections[name].model_dump(mode="json"), sort_keys=True)
+        return hashlib.sha256(payload.encode()).hexdigest()[:16]
+
+    @classmethod
+    def from_dict(cls, data: dict[str, dict[str, Any]], origin: str = "config") -> Config:
+        sections = {}
+        for name, model in SECTIONS.items():
+            try:
+                sections[name] = model.model_validate(data.get(name, {}))
+            except ValidationError as e:
+                raise ConfigError(f"{origin}: invalid [{name}] section:\n{e}") from None
+        return cls(sections)
+
+
+def load_config(root: Path, overrides: list[str] | None = None) -> Config:
+    """Read ``root/datagen.toml``, apply ``--set`` overrides and validate every section."""
+    path = Path(root) / CONFIG_FILE
+    data: dict[str, dict[str, Any]] = {}
+    if path.exists():
+        try:
+            data = tomlkit.parse(path.read_text()).unwrap()
+        except Exception as e:
+            raise ConfigError(f"{path}: not valid TOML: {e}") from None
+    # Plugins register config sections, so they are imported before anything is validated.
+    raw = parse_overrides(overrides, check=False)
+    plugins = (raw.get("workspace", {}).get("plugins") or data.get("workspace", {}).get("plugins")
+               or WorkspaceConfig.model_fields["plugins"].default)
+    load_plugins(plugins)
+    for section, values in parse_overrides(overrides).items():
+        data.setdefault(section, {}).update(values)
+    env_overrides(data)
+    return Config.from_dict(data, origin=str(path))
+
+
+def env_overrides(data: dict[str, dict[str, Any]]) -> None:
+    """DATAGEN_LLM_BASE_URL, DATAGEN_LLM_MODEL, DATAGEN_VLM_* override the [llm] / [vlm] sections."""
+    for section in ("llm", "vlm"):
+        if section not in SECTIONS:
+            continue
+        for key in ("base_url", "model", "api_key_env"):
+            value = os.environ.get(f"DATAGEN_{section.upper()}_{key.upper()}")
+            if value:
+                data.setdefault(section, {})[key] = value
+
+
+def render_toml(config: Config) -> str:
+    """Every section with its values and one comment per key (the field's description)."""
+    doc = tomlkit.document()
+    doc.add(tomlkit.comment("datagen workspace configuration. Every key is documented; edit and rerun."))
+    doc.add(tomlkit.comment("Override one run with: datagen run --set section.key=value"))
+    for name, model in config.sections.items():
+        table = tomlkit.table()
+        doc_line = (type(model).__doc__ or "").strip().splitlines()
+        if doc_line:
+            table.add(tomlkit.comment(doc_line[0]))
+        for key, info in type(model).model_fields.items():
+            dumped = model.model_dump(mode="json")[key]
+            if dumped is None:
+                table.add(tomlkit.comment(f"{key} = (unset)  # {info.description or ''}"))
+                continue
+            item = tomlkit.item(dumped)
+            if info.description:
+                item.comment(info.description)
+            table.add(key, item)
+        doc.add(name, table)
+    return tomlkit.dumps(doc)

@@ -1,0 +1,281 @@
+"""A workspace is a folder: config, Parquet tables, artifacts, and a DuckDB catalog of views.
+
+```
+ws/datagen.toml                     every section's config, commented
+ws/catalog.duckdb                   views over every table (for `datagen sql` and plain duckdb)
+ws/tables/<table>/<writer>-<shard>.parquet
+ws/artifacts/<kind>/...             depth maps and other per-image files
+```
+Writes are atomic: a part is written under ``ws/tmp/`` and renamed into place, so a killed process
+never leaves a visible partial part. Parts record their schema version; reading a part written
+with another version is a clear error. Internal reads use an in-memory DuckDB connection, so
+worker processes never contend for the catalog file's lock.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import uuid
+from collections.abc import Iterable
+from pathlib import Path
+
+import duckdb
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from datagen.config import CONFIG_FILE, Config, load_config, load_plugins, render_toml
+from schemas import TABLES, arrow_schema, table_model
+from schemas.arrow import SCHEMA_VERSION_KEY
+
+CATALOG_FILE = "catalog.duckdb"
+EMPTY_PART = "_schema.parquet"
+
+# Derived views: name -> SQL over table and view names. Registered by the modules that own them.
+VIEWS: dict[str, str] = {}
+
+
+def register_view(name: str, sql: str) -> None:
+    VIEWS[name] = sql
+
+
+class WorkspaceError(RuntimeError):
+    """A workspace that is missing, malformed, or holds data this version cannot read."""
+
+
+class SchemaVersionError(WorkspaceError):
+    pass
+
+
+def _sql_str(s: str | Path) -> str:
+    return "'" + str(s).replace("'", "''") + "'"
+
+
+def shard_part_name(writer: str, shard: int) -> str:
+    return f"{writer}-{shard:06d}.parquet"
+
+
+class Workspace:
+    def __init__(self, root: Path | str):
+        self.root = Path(root).resolve()
+
+    # -- layout ---------------------------------------------------------------------------------
+    @property
+    def tables_dir(self) -> Path:
+        return self.root / "tables"
+
+    @property
+    def artifacts_dir(self) -> Path:
+        return self.root / "artifacts"
+
+    @property
+    def tmp_dir(self) -> Path:
+        return self.root / "tmp"
+
+    @property
+    def catalog_path(self) -> Path:
+        return self.root / CATALOG_FILE
+
+    def table_dir(self, table: str) -> Path:
+        return self.tables_dir / table
+
+    @classmethod
+    def init(cls, root: Path | str, overrides: list[str] | None = None) -> Workspace:
+        """Create a workspace (idempotent: an existing datagen.toml is kept)."""
+        ws = cls(root)
+        load_plugins()
+        ws.root.mkdir(parents=True, exist_ok=True)
+        for d in (ws.tables_dir, ws.artifacts_dir, ws.tmp_dir):
+            d.mkdir(exist_ok=True)
+        cfg_path = ws.root / CONFIG_FILE
+        if not cfg_path.exists():
+            cfg = load_config(ws.root, overrides)
+            _atomic_write_text(cfg_path, render_toml(cfg), ws.tmp_dir)
+        for name in TABLES:
+            ws.ensure_table(name)
+        ws.refresh_catalog()
+        return ws
+
+    @classmethod
+    def open(cls, root: Path | str | None) -> Workspace:
+        if root is None:
+            raise WorkspaceError("no workspace given: pass -w/--workspace DIR or set DATAGEN_WORKSPACE")
+        ws = cls(root)
+        if not (ws.root / CONFIG_FILE).exists():
+            raise WorkspaceError(f"{ws.root} is not a datagen workspace (no {CONFIG_FILE}); run `datagen init`")
+        ws.config()  # imports the workspace's plugins, so its stages and tables are known
+        for d in (ws.tables_dir, ws.artifacts_dir, ws.tmp_dir):
+            d.mkdir(exist_ok=True)
+        return ws
+
+    def config(self, overrides: list[str] | None = None) -> Config:
+        return load_config(self.root, overrides)
+
+    # -- writing --------------------------------------------------------------------------------
+    def ensure_table(self, table: str) -> Path:
+        """Create the table folder with its zero-row schema part (so views over empty tables bind)."""
+        d = self.table_dir(table)
+        d.mkdir(parents=True, exist_ok=True)
+        schema = arrow_schema(table_model(table))
+        empty = d / EMPTY_PART
+        if not empty.exists() or pq.read_schema(empty).metadata != schema.metadata:
+            self._write_atomic(empty, schema.empty_table())
+        return d
+
+    def write_part(self, table: str, part: str, data: pa.Table) -> Path:
+        """Write one part atomically (temp file + rename). ``data`` must have the table's schema."""
+        schema = arrow_schema(table_model(table))
+        if not data.schema.equals(schema, check_metadata=False):
+            data = data.cast(schema)
+        data = data.replace_schema_metadata(schema.metadata)
+        d = self.ensure_table(table)
+        return self._write_atomic(d / part, data)
+
+    def write_part_from_query(self, table: str, part: str, sql: str, con: duckdb.DuckDBPyConnection) -> Path:
+        """Materialise a (possibly huge) query result as one part without holding it in memory."""
+        schema = arrow_schema(table_model(table))
+        d = self.ensure_table(table)
+        self.tmp_dir.mkdir(exist_ok=True)
+        tmp = self.tmp_dir / f"{uuid.uuid4().hex}.parquet"
+        reader = con.sql(sql).to_arrow_reader(256_000)
+        with pq.ParquetWriter(tmp, schema) as writer:
+            for batch in reader:
+                t = pa.Table.from_batches([batch])
+                if not t.schema.equals(schema, check_metadata=False):
+                    t = t.cast(schema)
+                writer.write_table(t.replace_schema_metadata(schema.metadata))
+        os.replace(tmp, d / part)
+        return d / part
+
+    def _write_atomic(self, path: Path, data: pa.Table) -> Path:
+        self.tmp_dir.mkdir(exist_ok=True)
+        tmp = self.tmp_dir / f"{uuid.uuid4().hex}.parquet"
+        pq.write_table(data, tmp, compression="zstd")
+        os.replace(tmp, path)
+        return path
+
+    def remove_parts(self, table: str, pattern: str) -> int:
+        """Delete the parts of ``table`` whose file name matches the glob ``pattern``."""
+        n = 0
+        for p in self.table_dir(table).glob(pattern):
+            if p.name != EMPTY_PART:
+                p.unlink()
+                n += 1
+        return n
+
+    # -- reading --------------------------------------------------------------------------------
+    def parts(self, table: str) -> list[Path]:
+        d = self.table_dir(table)
+        return sorted(p for p in d.glob("*.parquet") if p.name != EMPTY_PART) if d.exists() else []
+
+    def check_versions(self, table: str, files: Iterable[Path] | None = None) -> None:
+        """Raise SchemaVersionError naming the part whose schema version differs from this code's."""
+        model = table_model(table)
+        files = list(files) if files is not None else self.parts(table)
+        if not files:
+            return
+        con = duckdb.connect()
+        rows = con.execute(
+            "SELECT file_name, value FROM parquet_kv_metadata(?) WHERE key = ?",
+            [[str(f) for f in files], SCHEMA_VERSION_KEY],
+        ).fetchall()
+        found = {Path(f).name: v for f, v in rows}
+        for f in files:
+            v = found.get(Path(f).name)
+            version = v.decode() if isinstance(v, bytes) else v
+            if version != str(model.schema_version):
+                raise SchemaVersionError(
+                    f"{f}: part of table {table!r} has schema version {version}, this datagen reads "
+                    f"version {model.schema_version}; rerun the stage that writes it with --force"
+                )
+
+    def connect(self) -> duckdb.DuckDBPyConnection:
+        """An in-memory DuckDB connection with a view per table and every derived view."""
+        con = duckdb.connect()
+        self._create_views(con, temporary=True)
+        return con
+
+    def _create_views(self, con: duckdb.DuckDBPyConnection, temporary: bool) -> None:
+        kind = "TEMP VIEW" if temporary else "VIEW"
+        for name in TABLES:
+            d = self.ensure_table(name)
+            con.execute(f"CREATE OR REPLACE {kind} {name} AS SELECT * FROM read_parquet({_sql_str(d / '*.parquet')})")
+        for name, sql in VIEWS.items():
+            con.execute(f"CREATE OR REPLACE {kind} {name} AS {sql}")
+
+    def query(self, sql: str, params: list | None = None) -> pa.Table:
+        con = self.connect()
+        try:
+            return con.sql(sql, params=params or None).to_arrow_table()
+        finally:
+            con.close()
+
+    def read(self, table: str, where: str | None = None, params: list | None = None) -> pa.Table:
+        """Whole table (or a filtered subset) as Arrow, after checking part versions."""
+        self.check_versions(table)
+        d = self.ensure_table(table)
+        sql = f"SELECT * FROM read_parquet({_sql_str(d / '*.parquet')})"
+        if where:
+            sql += f" WHERE {where}"
+        con = duckdb.connect()
+        try:
+            t = con.sql(sql, params=params or None).to_arrow_table()
+        finally:
+            con.close()
+        schema = arrow_schema(table_model(table))
+        return t.cast(schema) if t.num_rows else schema.empty_table()
+
+    def read_shard(self, table: str, shard: int) -> pa.Table:
+        """The rows of one shard. Partitioned tables are read from their shard's parts only."""
+        model = table_model(table)
+        if not model.partitioned:
+            return self.read(table, "shard = ?", [shard])
+        files = sorted(self.table_dir(table).glob(f"*-{shard:06d}.parquet"))
+        if not files:
+            return arrow_schema(model).empty_table()
+        self.check_versions(table, files)
+        return pa.concat_tables([pq.read_table(f) for f in files]).cast(arrow_schema(model))
+
+    def refresh_catalog(self) -> bool:
+        """Rewrite the catalog's views (absolute paths, so rerun after moving the workspace).
+
+        Returns False when another process holds the catalog open; the tables are unaffected.
+        """
+        try:
+            con = duckdb.connect(str(self.catalog_path))
+        except duckdb.IOException:
+            return False
+        try:
+            self._create_views(con, temporary=False)
+        finally:
+            con.close()
+        return True
+
+    # -- artifacts ------------------------------------------------------------------------------
+    def artifact_path(self, kind: str, name: str) -> Path:
+        p = self.artifacts_dir / kind / name
+        p.parent.mkdir(parents=True, exist_ok=True)
+        return p
+
+    def relpath(self, path: Path) -> str:
+        return str(Path(path).resolve().relative_to(self.root))
+
+    def abspath(self, rel: str) -> Path:
+        return self.root / rel
+
+
+def _atomic_write_text(path: Path, text: str, tmp_dir: Path) -> None:
+    tmp_dir.mkdir(parents=True, exist_ok=True)
+    tmp = tmp_dir / f"{uuid.uuid4().hex}.txt"
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def safe_name(s: str) -> str:
+    """A string usable as a file name (ids contain ':' and '/')."""
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", s)
+
+
+def copy_tree(src: Path, dst: Path) -> None:
+    shutil.copytree(src, dst, dirs_exist_ok=True)

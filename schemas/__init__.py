@@ -1,0 +1,37 @@
+"""Row models of every table (pydantic v2) and their Arrow schemas."""
+
+from schemas.arrow import arrow_schema, columns_to_table, rows_to_table
+from schemas.base import TABLES, Row, table_model
+from schemas.core import (
+    AnnotationRow,
+    CategorySourceRow,
+    ErrorRow,
+    GTBox3D,
+    ImageRow,
+    ImageSourceRow,
+    IngestBatchRow,
+    Source,
+    StageRunRow,
+)
+from schemas.geometry import GeometryRow, GravitySource, KSource
+
+__all__ = [
+    "TABLES",
+    "AnnotationRow",
+    "CategorySourceRow",
+    "ErrorRow",
+    "GTBox3D",
+    "GeometryRow",
+    "GravitySource",
+    "KSource",
+    "ImageRow",
+    "ImageSourceRow",
+    "IngestBatchRow",
+    "Row",
+    "Source",
+    "StageRunRow",
+    "arrow_schema",
+    "columns_to_table",
+    "rows_to_table",
+    "table_model",
+]

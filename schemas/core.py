@@ -1,0 +1,157 @@
+"""Rows of the ingest and bookkeeping tables: images, categories, annotations, errors, stage runs."""
+
+from __future__ import annotations
+
+import enum
+
+from pydantic import BaseModel, Field
+
+from schemas.base import Mat3, Row, Vec3, Vec4
+
+
+class Source(enum.StrEnum):
+    coco = "coco"
+    lvis = "lvis"
+    objects365 = "objects365"
+    v3det = "v3det"
+    omni3d = "omni3d"
+    synth = "synth"
+
+
+class ImageRow(Row):
+    """One image file. Keyed by file identity: COCO and LVIS rows of the same file share it."""
+
+    table_name = "images"
+    primary_key = ("image_id",)
+    partitioned = False
+
+    image_id: str = Field(description="stable id: '<source>:<source image id>' of the first source seen")
+    file_key: str = Field(description="file identity: blake2b of size + first and last 64 KiB of the file")
+    file_path: str = Field(description="absolute path of the image file")
+    width: int
+    height: int
+    shard: int = Field(description="shard number, assigned at ingest; never changes")
+    ingest_batch: str
+    K_px: Mat3 | None = Field(None, description="intrinsics from the dataset, pixels of the original image")
+    exif_focal_px: float | None = Field(None, description="focal length in pixels from EXIF, when present")
+    gravity_cam: Vec3 | None = Field(None, description="down direction in the camera frame from the dataset")
+    depth_path: str | None = Field(None, description="sensor depth map file from the dataset")
+    depth_scale: float | None = Field(None, description="multiplier turning depth file values into metres")
+    scene: str | None = None
+
+
+class ImageSourceRow(Row):
+    """What one source says about an image (one row per image and source)."""
+
+    table_name = "image_sources"
+    primary_key = ("image_id", "source")
+    partitioned = False
+
+    image_id: str
+    source: Source
+    source_image_id: str
+    split: str
+    file_name: str
+    not_exhaustive_category_ids: list[str] = Field(default_factory=list)
+    neg_category_ids: list[str] = Field(default_factory=list)
+    shard: int
+    ingest_batch: str
+
+
+class CategorySourceRow(Row):
+    """One source's category mapped onto the shared vocabulary (view ``categories``)."""
+
+    table_name = "category_sources"
+    primary_key = ("source", "source_category_id")
+    partitioned = False
+
+    category_id: str = Field(description="normalized name, the vocabulary key")
+    name: str = Field(description="normalized display name")
+    source: Source
+    source_category_id: str
+    source_name: str
+    synonyms: list[str] = Field(default_factory=list)
+    frequency: str | None = Field(None, description="LVIS frequency group r/c/f when given")
+    ingest_batch: str
+
+
+class GTBox3D(BaseModel):
+    """A ground-truth 3D box from an Omni3D-format source (camera frame, metres)."""
+
+    center_cam: Vec3
+    dimensions: Vec3 = Field(description="(W, H, L) metres")
+    R_cam: Mat3
+    valid3D: bool = True
+    visibility: float | None = None
+    truncation: float | None = None
+
+
+class AnnotationRow(Row):
+    """One 2D annotation as ingested. Objects annotated in two sources are linked by ``link_to``."""
+
+    table_name = "annotations"
+    primary_key = ("annotation_id",)
+    partitioned = False
+
+    annotation_id: str = Field(description="'<source>:<source annotation id>'")
+    image_id: str
+    shard: int
+    source: Source
+    source_annotation_id: str
+    category_id: str
+    bbox_xyxy: Vec4 = Field(description="XYXY pixels of the original image")
+    area: float
+    iscrowd: bool = False
+    mask_rle: str | None = Field(None, description="COCO compressed RLE counts at the image size")
+    link_to: str | None = Field(None, description="annotation_id of the same object from an earlier source")
+    gt_box3d: GTBox3D | None = None
+    ingest_batch: str
+
+
+class IngestBatchRow(Row):
+    """One committed ingest transaction."""
+
+    table_name = "ingest_batches"
+    primary_key = ("ingest_batch",)
+    partitioned = False
+
+    ingest_batch: str
+    kind: str = Field(description="coco | omni3d")
+    source: Source
+    file: str
+    images_added: int
+    annotations_added: int
+    rows_skipped: int
+
+
+class ErrorRow(Row):
+    """A row that failed: which stage, which key, what kind of problem, and the message."""
+
+    table_name = "errors"
+    primary_key = ("stage", "key", "kind")
+
+    stage: str
+    key: str
+    kind: str
+    message: str
+    file: str | None = None
+    shard: int | None = None
+
+
+class StageRunRow(Row):
+    """One finished (or failed) shard of a stage, or a table stage's run (shard = -1)."""
+
+    table_name = "stage_runs"
+    primary_key = ("stage", "shard")
+
+    stage: str
+    shard: int
+    status: str = Field(description="ok | failed")
+    config_hash: str
+    stage_version: int
+    input_key: str = Field(description="fingerprint of the config chain and inputs this run used")
+    rows: int
+    errors: int
+    seconds: float
+    finished_at: str
+    message: str | None = None

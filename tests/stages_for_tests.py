@@ -1,0 +1,92 @@
+"""Small stages used by the engine tests (registered when a workspace lists this module in plugins)."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from pydantic import BaseModel, Field
+
+from datagen.config import register_section
+from datagen.engine import Resources, RowError, ShardStage, TableOutcome, TableStage, register_stage, rng_for
+from schemas import Row
+
+
+class ToyConfig(BaseModel):
+    """Toy stage for engine tests."""
+
+    delay_s: float = Field(0.0, description="sleep per row (to kill a run mid-way)")
+    crash_shards: list[int] = Field(default_factory=list, description="shards that crash while crash_marker exists")
+    crash_marker: str = Field("", description="file whose existence arms crash_shards (not part of the data)")
+    scale: float = Field(1.0, description="multiplies every value")
+
+
+register_section("toy", ToyConfig)
+
+
+class ToyRow(Row):
+    table_name = "toy_out"
+    primary_key = ("annotation_id",)
+
+    annotation_id: str
+    image_id: str
+    shard: int
+    value: float
+    draws: list[float]
+
+
+class ToySumRow(Row):
+    table_name = "toy_sum"
+    primary_key = ("category_id",)
+
+    category_id: str
+    n: int
+    total: float
+
+
+@register_stage
+class ToyStage(ShardStage):
+    name = "toy"
+    inputs = ("annotations",)
+    outputs = (ToyRow,)
+    config_section = "toy"
+
+    def items(self, inputs, config):
+        cfg = config["toy"]
+        anns = inputs["annotations"]
+        armed = bool(cfg.crash_marker) and Path(cfg.crash_marker).exists()
+        if armed and anns.num_rows and anns["shard"][0].as_py() in cfg.crash_shards:
+            raise RuntimeError("toy crash requested")
+        for r in inputs["annotations"].to_pylist():
+            yield r["annotation_id"], r
+
+    def process(self, ann, config):
+        if ann["category_id"] == "bad":
+            raise RowError("bad_category", f"annotation {ann['annotation_id']}: category 'bad' is refused")
+        if config["toy"].delay_s:
+            time.sleep(config["toy"].delay_s)
+        draws = rng_for(config.workspace.seed, ann["annotation_id"]).normal(size=3)
+        return [ToyRow(annotation_id=ann["annotation_id"], image_id=ann["image_id"], shard=ann["shard"],
+                       value=float(draws.sum() * config["toy"].scale), draws=draws.tolist())]
+
+
+@register_stage
+class ToyGpuStage(ToyStage):
+    name = "toy_gpu"
+    resources = Resources(cpus=0.5, gpus=0.5)
+
+
+@register_stage
+class ToySumStage(TableStage):
+    name = "toy_sum"
+    after = ("toy",)
+    inputs = ("toy_out", "annotations")
+    outputs = (ToySumRow,)
+
+    def run(self, ws, config):
+        con = ws.connect()
+        sql = ("SELECT a.category_id, count(*)::BIGINT AS n, sum(t.value) AS total FROM toy_out t "
+               "JOIN annotations a USING (annotation_id) GROUP BY 1 ORDER BY 1")
+        ws.write_part_from_query("toy_sum", "toy_sum-table.parquet", sql, con)
+        n = con.execute("SELECT count(*) FROM toy_sum").fetchone()[0]
+        return TableOutcome(rows=int(n))
