@@ -1,0 +1,86 @@
+"""Configuration of one OpenAI-compatible chat-completions endpoint ([llm] and [vlm] in datagen.toml).
+
+Every field carries a ``description`` because the workspace writer emits it as a comment next to the
+value in ``datagen.toml``; keep them short and self-contained.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+EndpointKind = Literal["llm", "vlm"]
+
+# Environment variables that override the matching field; the prefix is DATAGEN_LLM_ or DATAGEN_VLM_.
+_ENV_FIELDS: dict[str, str] = {
+    "BASE_URL": "base_url",
+    "MODEL": "model",
+    "API_KEY_ENV": "api_key_env",
+}
+
+
+class LLMEndpointConfig(BaseModel):
+    """Where and how to call one OpenAI-compatible endpoint (OpenAI, vLLM, SGLang, Ollama)."""
+
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+    base_url: str = Field(
+        "http://127.0.0.1:8000/v1",
+        description="OpenAI-compatible API root; requests go to {base_url}/chat/completions",
+    )
+    model: str = Field("gpt-4.1-mini", description="model name sent in every request")
+    api_key_env: str = Field(
+        "OPENAI_API_KEY",
+        description="name of the environment variable holding the API key; unset -> no Authorization header",
+    )
+    temperature: float = Field(0.0, ge=0.0, le=2.0, description="sampling temperature (0 = greedy)")
+    max_tokens: int = Field(
+        2048, ge=0, description="max completion tokens per reply; 0 = do not send (server default)"
+    )
+    timeout_s: float = Field(60.0, gt=0.0, description="per-request timeout in seconds (connect/read/write)")
+    max_retries: int = Field(5, ge=0, description="retries on HTTP 429, 5xx, timeouts and connection errors")
+    backoff_base_s: float = Field(
+        0.5, ge=0.0, description="exponential backoff base in seconds (full jitter: U(0, base*2^n))"
+    )
+    backoff_max_s: float = Field(
+        30.0, ge=0.0, description="cap on one backoff sleep, also caps a server's Retry-After"
+    )
+    max_concurrency: int = Field(8, ge=1, description="max requests in flight at once")
+    requests_per_minute: float = Field(
+        600.0, ge=0.0, description="request-rate limit (token bucket); 0 = unlimited"
+    )
+    max_reasks: int = Field(
+        2, ge=0, description="re-asks after a malformed or schema-invalid structured reply"
+    )
+
+
+def llm_defaults() -> LLMEndpointConfig:
+    """Defaults of the [llm] section: a text model for size priors and other text-only calls."""
+    return LLMEndpointConfig()
+
+
+def vlm_defaults() -> LLMEndpointConfig:
+    """Defaults of the [vlm] section: a vision-language model that scores rendered candidates."""
+    return LLMEndpointConfig(model="Qwen3.5-9B")
+
+
+def apply_env_overrides(cfg: LLMEndpointConfig, kind: EndpointKind) -> LLMEndpointConfig:
+    """Return a copy of ``cfg`` with ``DATAGEN_{LLM|VLM}_{BASE_URL,MODEL,API_KEY_ENV}`` applied.
+
+    Empty variables are ignored so that ``DATAGEN_LLM_MODEL=`` in a shell does not blank the model.
+    The input is not modified.
+    """
+    if kind not in ("llm", "vlm"):
+        raise ValueError(f"kind must be 'llm' or 'vlm', got {kind!r}")
+    prefix = f"DATAGEN_{kind.upper()}_"
+    updates = {
+        field: value
+        for suffix, field in _ENV_FIELDS.items()
+        if (value := os.environ.get(prefix + suffix, "").strip())
+    }
+    if not updates:
+        return cfg.model_copy()
+    # Re-validate rather than model_copy(update=...), which would skip validation.
+    return LLMEndpointConfig.model_validate({**cfg.model_dump(), **updates})
