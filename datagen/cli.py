@@ -19,7 +19,9 @@ app = typer.Typer(help="Lift 2D detection annotations into verified 3D boxes.", 
 config_app = typer.Typer(help="Inspect the workspace configuration.", no_args_is_help=True)
 ingest_app = typer.Typer(help="Ingest 2D (COCO-format) or 3D (Omni3D-format) annotation files.",
                          no_args_is_help=True)
+eval_app = typer.Typer(help="Evaluate candidates or predictions against ground truth.", no_args_is_help=True)
 app.add_typer(config_app, name="config")
+app.add_typer(eval_app, name="eval")
 app.add_typer(ingest_app, name="ingest")
 
 console = Console()
@@ -302,6 +304,28 @@ def ingest_omni3d_cmd(
         _fail(str(e))
     ws.refresh_catalog()
     _ingest_summary(report, as_json)
+
+
+# -- evaluation -----------------------------------------------------------------------------------
+@eval_app.command("candidates")
+def eval_candidates_cmd(
+    workspace: WorkspaceOpt = None,
+    masks: Annotated[str, typer.Option("--masks", help="all | with_mask | box_only objects")] = "all",
+    as_json: JsonOpt = False,
+) -> None:
+    """Candidate quality per generator and step against GT boxes (3D IoU, centre/size/yaw errors).
+
+    Example: datagen eval candidates -w ws --json
+    """
+    from datagen.evaluation.candidates import evaluate_candidates
+
+    ws = _open(workspace)
+    report = evaluate_candidates(ws, masks=masks)
+    if as_json:
+        print(json.dumps(report))
+        return
+    print_rows(report["by_generator"], title="candidates vs ground truth")
+    print_rows([{"step": k, **v} for k, v in report["best_of"].items()], title="best of candidates (oracle)")
 
 
 # -- synthetic data and demo ----------------------------------------------------------------------

@@ -227,7 +227,10 @@ class Workspace:
         return t.cast(schema) if t.num_rows else schema.empty_table()
 
     def read_shard(self, table: str, shard: int) -> pa.Table:
-        """The rows of one shard. Partitioned tables are read from their shard's parts only."""
+        """The rows of one shard. Partitioned tables are read from their shard's parts only; derived
+        views (e.g. ``objects``) are queried with a shard filter."""
+        if table not in TABLES and table in VIEWS:
+            return self.query(f"SELECT * FROM {table} WHERE shard = ?", [shard])
         model = table_model(table)
         if not model.partitioned:
             return self.read(table, "shard = ?", [shard])
