@@ -1,0 +1,52 @@
+"""3D detection evaluation: AP3D (Omni3D protocol), centre-distance AP, TP errors, ODS.
+
+Python API::
+
+    from training.evaluation import evaluate
+    result = evaluate("omni3d_val.json", "predictions.json", nms_iou=0.6)
+    result["AP3D"], result["ODS"], result["per_category"]["chair"]
+
+``run_evaluation`` is what the CLI calls; ``python -m training.evaluation GT PRED --json`` works
+without it. The protocol is documented in :mod:`training.evaluation.evaluator`.
+"""
+
+from training.evaluation.ap import REC_THRS, average_precision
+from training.evaluation.evaluator import (
+    DEPTH_BINS,
+    DIST_TAUS,
+    IOU_THRS,
+    SUMMARY_KEYS,
+    TP_ERROR_TAU,
+    evaluate,
+    filter_predictions,
+    format_report,
+    frequency_group,
+    run_evaluation,
+    summary,
+)
+from training.evaluation.io import GroundTruth, Predictions, load_ground_truth, load_predictions, omni3d_is_ignore
+from training.evaluation.ods import ods_score, rotation_angle, tp_errors
+
+__all__ = [
+    "DEPTH_BINS",
+    "DIST_TAUS",
+    "IOU_THRS",
+    "REC_THRS",
+    "SUMMARY_KEYS",
+    "TP_ERROR_TAU",
+    "GroundTruth",
+    "Predictions",
+    "average_precision",
+    "evaluate",
+    "filter_predictions",
+    "format_report",
+    "frequency_group",
+    "load_ground_truth",
+    "load_predictions",
+    "ods_score",
+    "omni3d_is_ignore",
+    "rotation_angle",
+    "run_evaluation",
+    "summary",
+    "tp_errors",
+]
