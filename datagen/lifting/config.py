@@ -1,0 +1,129 @@
+"""Config models of object-point extraction and the pure-geometry generators.
+
+Defaults are the WildDet3D-Data paper's values where it gives them (256 anchors, Mahalanobis
+alpha = 0.5); the others were tuned on ``datagen.synth`` scenes and are marked as ours.
+"""
+
+from __future__ import annotations
+
+from pydantic import BaseModel, Field
+
+
+class ObjectPointsConfig(BaseModel):
+    """How an annotation's 2D mask or box becomes a cleaned 3D point set and its anchors."""
+
+    max_points: int = Field(2048, gt=0, description="cleaned points kept per object (random subsample above this)")
+    min_points: int = Field(30, gt=0, description="fewer cleaned points than this: the object is skipped (ValueError)")
+    # Mask erosion (mask path).
+    erosion_frac: float = Field(
+        0.06, ge=0.0, description="erosion radius as a share of the mask's equivalent radius sqrt(area / pi)"
+    )
+    erosion_max_px: int = Field(3, ge=0, description="largest erosion radius in px at the working resolution")
+    erosion_min_keep: float = Field(
+        0.5, gt=0.0, le=1.0, description="erosion radius is halved until at least this share of the mask survives"
+    )
+    # Box path: background removal.
+    box_grid_px: int = Field(
+        96, gt=8, description="box-only path: the box is segmented on a grid of about this many cells per side"
+    )
+    edge_rel: float = Field(
+        0.04, gt=0.0, description="box-only path: depth step between grid neighbours, as a share of depth, that cuts"
+    )
+    edge_abs_m: float = Field(0.04, gt=0.0, description="box-only path: smallest depth step (m) that cuts")
+    min_component_share: float = Field(
+        0.02, ge=0.0, description="box-only path: smooth-depth regions smaller than this share of the box are dropped"
+    )
+    near_scale_m: float = Field(
+        1.0, gt=0.0, description="box-only path: a region's score decays as exp(-(depth - nearest) / this)"
+    )
+    central_weight: float = Field(
+        0.5, ge=0.0, description="box-only path: region score = size x (this + its share in the box's central half)"
+    )
+    keep_depth_m: float = Field(
+        0.35, ge=0.0, description="box-only path: other regions within this median-depth gap of the chosen one join it"
+    )
+    support_band_m: float = Field(
+        0.03, gt=0.0, description="box-only path: points within this distance of (or below) the support plane are floor"
+    )
+    support_min_share: float = Field(
+        0.05, ge=0.0, description="box-only path: a support plane needs this share of the box's points as inliers"
+    )
+    support_iterations: int = Field(96, gt=0, description="box-only path: RANSAC hypotheses of the support plane")
+    # Cleaning.
+    sor_k: int = Field(8, gt=0, description="statistical outlier removal: neighbours per point")
+    sor_std_ratio: float = Field(
+        2.0, gt=0.0, description="statistical outlier removal: drop mean kNN distance > mean + this * std"
+    )
+    cluster_max_points: int = Field(
+        384, gt=10, description="HDBSCAN runs on a random subsample of this size; the rest take their nearest label"
+    )
+    hdbscan_min_cluster_share: float = Field(
+        0.05, gt=0.0, description="HDBSCAN min_cluster_size as a share of the clustered points"
+    )
+    hdbscan_min_samples: int = Field(8, gt=0, description="HDBSCAN min_samples")
+    merge_gap_m: float = Field(
+        0.08, ge=0.0, description="clusters whose closest point is within this gap (m) of the main cluster join it"
+    )
+    merge_gap_spacing: float = Field(
+        6.0, ge=0.0, description="the linking gap is at least this many median sample spacings (sparse large objects)"
+    )
+    min_group_share: float = Field(
+        0.03, ge=0.0, description="linked groups smaller than this share of the clustered sample are dropped"
+    )
+    behind_m: float = Field(0.3, ge=0.0, description="a linked group this far (m) behind the object is dropped")
+    behind_rel: float = Field(0.05, ge=0.0, description="plus this share of the object's depth")
+    min_cluster_keep: float = Field(
+        0.3, ge=0.0, le=1.0, description="if the kept clusters hold less than this share, clustering is not applied"
+    )
+    # Anchors.
+    n_anchors: int = Field(256, gt=0, description="anchor points sampled per object (paper: 256)")
+    mahalanobis_alpha: float = Field(
+        0.5, ge=0.0, description="anchor sampling weight exp(-alpha * d^2), d the Mahalanobis distance (paper: 0.5)"
+    )
+    # Occlusion.
+    occluder_margin_m: float = Field(
+        0.1, ge=0.0, description="a pixel occludes when its depth is this much nearer than the object's near depth"
+    )
+    occluder_margin_rel: float = Field(0.03, ge=0.0, description="plus this share of the object's depth")
+
+
+class RansacPcaConfig(BaseModel):
+    """Gravity-aligned RANSAC rectangle fit of the footprint plus vertical extent."""
+
+    max_points: int = Field(1024, gt=0, description="points used by the fit (random subsample)")
+    n_hypotheses: int = Field(96, gt=0, description="RANSAC yaw hypotheses drawn from point pairs")
+    min_pair_frac: float = Field(
+        0.15, ge=0.0, description="a hypothesis pair is at least this share of the footprint's extent apart"
+    )
+    refine_deg: float = Field(3.0, ge=0.0, description="half-width (deg) of the local yaw search around the best")
+    refine_steps: int = Field(13, gt=0, description="yaw samples of the local search")
+    inlier_m: float = Field(0.03, gt=0.0, description="a point within this distance (m) of a rectangle edge is inlier")
+    inlier_rel: float = Field(0.01, ge=0.0, description="plus this share of the object's distance to the camera")
+    extent_quantile: float = Field(
+        0.01, ge=0.0, lt=0.5, description="extents are taken between these quantiles (and 1 - it) of the coordinates"
+    )
+    min_aspect: float = Field(
+        0.3, ge=0.0, le=1.0,
+        description="a footprint side thinner than this share of the other (one visible face) is grown away from "
+        "the camera to it",
+    )
+    min_dim_m: float = Field(0.02, gt=0.0, description="smallest box dimension (m)")
+    face_min_share: float = Field(
+        0.1, ge=0.0, description="a rectangle edge counts as a visible face with this share of the edge inliers"
+    )
+    floor_snap_m: float = Field(
+        0.08, ge=0.0, description="bottom within this distance (m) of the floor plane: the box extends to the floor"
+    )
+
+
+class BaselineConfig(BaseModel):
+    """tight_pca_baseline: points in the 2D box, DBSCAN largest cluster, PCA yaw, tight min/max box.
+
+    Evaluation-only. The parameters are fixed on purpose (not tuned per data set) so the baseline
+    stays an honest reference.
+    """
+
+    max_points: int = Field(3000, gt=0, description="points in the box kept on a regular pixel stride")
+    dbscan_eps_m: float = Field(0.1, gt=0.0, description="DBSCAN eps (m)")
+    dbscan_min_samples: int = Field(8, gt=0, description="DBSCAN min_samples")
+    min_points: int = Field(10, gt=0, description="fewer points than this in the box: ValueError")

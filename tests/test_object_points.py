@@ -1,0 +1,225 @@
+"""Object points: mask erosion, box-only background removal, anchors, occlusion ratio."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from datagen.lifting import (
+    ObjectPointsConfig,
+    adaptive_erosion_radius,
+    clean_points,
+    erode_mask_adaptive,
+    extract_object_points,
+    mahalanobis_sq,
+    sample_anchors,
+)
+
+F = 150.0
+
+
+def _K(w: int, h: int) -> np.ndarray:
+    return np.array([[F, 0, (w - 1) / 2], [0, F, (h - 1) / 2], [0, 0, 1.0]])
+
+
+def _rays(w: int, h: int) -> np.ndarray:
+    K = _K(w, h)
+    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    return np.stack([(u - K[0, 2]) / F, (v - K[1, 2]) / F, np.ones_like(u)], -1)
+
+
+def _box_t(d: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Ray parameter (= depth for z = 1 rays) of the first hit of an axis-aligned box, inf on a miss."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t1, t2 = lo / d, hi / d
+    tn = np.nanmax(np.minimum(t1, t2), axis=-1)
+    tf = np.nanmin(np.maximum(t1, t2), axis=-1)
+    return np.where((tf >= tn) & (tn > 0), tn, np.inf)
+
+
+def _room(w: int = 160, h: int = 120, boxes=()) -> tuple[np.ndarray, list[np.ndarray]]:
+    """Level camera 1.2 m above the floor, wall at z = 6 m; boxes (lo, hi) in the camera frame.
+    Returns depth (h, w) m and each box's visible mask."""
+    d = _rays(w, h)
+    with np.errstate(divide="ignore"):
+        t_floor = np.where(d[..., 1] > 0, 1.2 / d[..., 1], np.inf)
+    ts = [np.full((h, w), 6.0), t_floor] + [_box_t(d, np.asarray(lo), np.asarray(hi)) for lo, hi in boxes]
+    T = np.stack(ts)
+    first = np.argmin(T, axis=0)
+    return T.min(axis=0).astype(np.float32), [first == 2 + i for i in range(len(boxes))]
+
+
+def _bbox(m: np.ndarray, pad: int = 0) -> np.ndarray:
+    r, c = np.nonzero(m)
+    return np.array([c.min() - pad, r.min() - pad, c.max() + pad, r.max() + pad], dtype=np.float64)
+
+
+def _inside(P: np.ndarray, lo, hi, tol: float = 0.02) -> np.ndarray:
+    return np.all((P >= np.asarray(lo) - tol) & (P <= np.asarray(hi) + tol), axis=1)
+
+
+# ----------------------------------------------------------------------------- erosion
+
+
+def test_erosion_is_adaptive_to_mask_size() -> None:
+    cfg = ObjectPointsConfig()
+    assert adaptive_erosion_radius(12 * 12, cfg) == 0  # small mask: untouched
+    assert adaptive_erosion_radius(200 * 200, cfg) == cfg.erosion_max_px  # large: capped
+    assert 0 < adaptive_erosion_radius(40 * 40, cfg) < cfg.erosion_max_px
+
+    big = np.zeros((300, 300), bool)
+    big[50:250, 50:250] = True
+    e, r = erode_mask_adaptive(big, cfg)
+    assert r == cfg.erosion_max_px
+    assert e.sum() == (200 - 2 * r) ** 2
+
+    small = np.zeros((40, 40), bool)
+    small[10:22, 10:22] = True
+    e, r = erode_mask_adaptive(small, cfg)
+    assert r == 0 and np.array_equal(e, small)
+
+
+def test_erosion_backs_off_for_thin_masks() -> None:
+    """A long thin mask (a pole) has a large area, but full erosion would erase it: radius shrinks."""
+    cfg = ObjectPointsConfig()
+    thin = np.zeros((2000, 12), bool)
+    thin[:, 3:9] = True  # 6 px wide, 12000 px: the area alone asks for the full radius
+    e, r = erode_mask_adaptive(thin, cfg)
+    assert adaptive_erosion_radius(thin.sum(), cfg) > r >= 1
+    assert e.sum() >= cfg.erosion_min_keep * thin.sum()
+
+
+def test_erosion_does_not_erode_at_the_image_border() -> None:
+    cfg = ObjectPointsConfig()
+    m = np.zeros((200, 200), bool)
+    m[:150, :150] = True  # truncated object touching the top-left corner
+    e, r = erode_mask_adaptive(m, cfg)
+    assert r > 0 and e[0, 0] and not e[149, 149]
+
+
+# ----------------------------------------------------------------------------- extraction
+
+
+def test_mask_path_points_lie_on_the_object() -> None:
+    lo, hi = [-0.4, 0.6, 3.3], [0.3, 1.2, 3.8]
+    depth, (m,) = _room(boxes=[(lo, hi)])
+    cfg = ObjectPointsConfig()
+    obj = extract_object_points(depth, _K(160, 120), _bbox(m), m, [], cfg, np.random.default_rng(0))
+    assert obj.source == "mask"
+    assert _inside(obj.points, lo, hi).all()
+    assert obj.anchors.shape == (cfg.n_anchors, 3)
+    assert obj.points.shape[0] <= cfg.max_points
+    assert obj.n_points >= obj.points.shape[0]
+    assert obj.occlusion_ratio == 0.0
+
+
+@pytest.mark.parametrize("with_gravity", [True, False])
+def test_box_path_removes_wall_and_floor_behind(with_gravity: bool) -> None:
+    """Box-only: the box around a box-shaped object holds the floor and the wall; points come from the object."""
+    lo, hi = [-0.4, 0.6, 3.3], [0.3, 1.2, 3.8]
+    depth, (m,) = _room(boxes=[(lo, hi)])
+    rng = np.random.default_rng(0)
+    depth = depth + rng.normal(0, 0.003, depth.shape).astype(np.float32)
+    g = np.array([0.0, 1.0, 0.0]) if with_gravity else None
+    obj = extract_object_points(depth, _K(160, 120), _bbox(m, pad=3), None, None, ObjectPointsConfig(), rng,
+                                gravity=g)
+    assert obj.source == "box"
+    inside = _inside(obj.points, lo, hi, tol=0.04)
+    assert inside.mean() > 0.97
+    # And the object is covered: its front face and top both present, spanning the box.
+    span = np.ptp(obj.points[inside], axis=0)
+    assert span[0] > 0.6 and span[1] > 0.5
+
+
+def test_box_path_with_known_floor_plane() -> None:
+    lo, hi = [-0.2, 0.7, 3.2], [0.4, 1.2, 3.6]
+    depth, (m,) = _room(boxes=[(lo, hi)])
+    floor = (np.array([0.0, 1.0, 0.0]), 1.2)
+    obj = extract_object_points(depth, _K(160, 120), _bbox(m, pad=3), None, None, ObjectPointsConfig(),
+                                np.random.default_rng(1), floor=floor)
+    assert _inside(obj.points, lo, hi, tol=0.04).mean() > 0.97
+
+
+def test_too_few_points_raises() -> None:
+    depth = np.zeros((50, 50), np.float32)
+    with pytest.raises(ValueError, match="too few points"):
+        extract_object_points(depth, _K(50, 50), np.array([10, 10, 30, 30.0]), None, None, ObjectPointsConfig(),
+                              np.random.default_rng(0))
+
+
+def test_extraction_is_deterministic_given_the_rng() -> None:
+    lo, hi = [-0.4, 0.6, 3.3], [0.3, 1.2, 3.8]
+    depth, (m,) = _room(w=320, h=240, boxes=[(lo, hi)])  # large enough to be subsampled
+    K = _K(320, 240)
+    a = extract_object_points(depth, K, _bbox(m), m, None, ObjectPointsConfig(), np.random.default_rng(9))
+    b = extract_object_points(depth, K, _bbox(m), m, None, ObjectPointsConfig(), np.random.default_rng(9))
+    np.testing.assert_array_equal(a.points, b.points)
+    np.testing.assert_array_equal(a.anchors, b.anchors)
+
+
+# ----------------------------------------------------------------------------- cleaning and anchors
+
+
+def test_cleaning_drops_outliers_and_background_blob_keeps_object_parts() -> None:
+    rng = np.random.default_rng(2)
+    seat = rng.random((600, 3)) * [0.5, 0.05, 0.5] + [0, 0.5, 3.0]
+    leg = rng.random((80, 3)) * [0.03, 0.4, 0.03] + [0, 0.55, 3.0]  # thin part touching the seat
+    wall = rng.random((150, 3)) * [0.4, 0.4, 0.01] + [0, 0.2, 4.5]  # background seen through, 1.5 m behind
+    stray = rng.random((15, 3)) * 3 + [0, 0, 1.0]  # flying pixels
+    P = np.concatenate([seat, leg, wall, stray])
+    keep = clean_points(P, ObjectPointsConfig(), np.random.default_rng(0))
+    assert keep[:600].mean() > 0.95
+    assert keep[600:680].mean() > 0.8
+    assert keep[680:830].mean() < 0.05
+    assert keep[830:].mean() < 0.3
+
+
+def test_anchors_downweight_outliers() -> None:
+    rng = np.random.default_rng(3)
+    core = rng.normal(0, 0.1, (2000, 3)) + [0, 0, 3]
+    out = rng.normal(0, 0.05, (100, 3)) + [0.6, 0, 3]  # ~6 sigma away: 4.8 % of the points
+    P = np.concatenate([core, out])
+    d2 = mahalanobis_sq(P)
+    assert d2[2000:].mean() > 5 * d2[:2000].mean()
+    A = sample_anchors(P, 256, 0.5, np.random.default_rng(0))
+    assert A.shape == (256, 3)
+    share_out = np.mean(A[:, 0] > 0.4)
+    assert share_out < 0.01  # vs 4.8 % uniformly
+    # With replacement when there are fewer points than anchors.
+    B = sample_anchors(P[:100], 256, 0.5, np.random.default_rng(0))
+    assert B.shape == (256, 3)
+    # alpha = 0 is uniform sampling: outliers come back at their share.
+    U = sample_anchors(P, 256, 0.0, np.random.default_rng(0))
+    assert np.mean(U[:, 0] > 0.4) > 0.02
+
+
+# ----------------------------------------------------------------------------- occlusion
+
+
+def test_occlusion_ratio_two_objects() -> None:
+    """Object A at 3 m; object B at 2 m in front covers its right part. ratio = covered / (visible + covered)."""
+    w, h = 160, 120
+    depth = np.full((h, w), 4.0, np.float32)
+    a = np.zeros((h, w), bool)
+    a[40:80, 40:100] = True  # A's full extent: 40 x 60 px
+    b = np.zeros((h, w), bool)
+    b[30:90, 85:120] = True  # B overlaps A's columns 85..99: 40 x 15 px hidden
+    depth[a] = 3.0
+    depth[b] = 2.0
+    a_vis = a & ~b
+    box_a = np.array([40, 40, 99, 79], dtype=np.float64)  # amodal box, as annotated
+    cfg = ObjectPointsConfig()
+    expect = (40 * 15) / (40 * 45 + 40 * 15)
+    K = _K(w, h)
+    with_masks = extract_object_points(depth, K, box_a, a_vis, [b], cfg, np.random.default_rng(0))
+    assert with_masks.occlusion_ratio == pytest.approx(expect, abs=0.01)
+    depth_only = extract_object_points(depth, K, box_a, a_vis, None, cfg, np.random.default_rng(0))
+    assert depth_only.occlusion_ratio == pytest.approx(expect, abs=0.01)
+    # B is in front of everything: nothing occludes it, A (behind) does not count.
+    ob = extract_object_points(depth, K, _bbox(b), b, [a_vis], cfg, np.random.default_rng(0))
+    assert ob.occlusion_ratio == 0.0
+    # Box-only A: the nearer surface inside the box is found from depth alone.
+    box_only = extract_object_points(depth, K, box_a, None, None, cfg, np.random.default_rng(0))
+    assert box_only.source == "box"
+    assert box_only.occlusion_ratio == pytest.approx(expect, abs=0.06)
+    assert np.all(np.abs(box_only.points[:, 2] - 3.0) < 0.05)
