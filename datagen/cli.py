@@ -286,6 +286,7 @@ def ingest_omni3d_cmd(
     depth_scale: Annotated[float, typer.Option("--depth-scale", help="metres per unit of .png depth")] = 0.001,
     source: Annotated[str, typer.Option("--source")] = "omni3d",
     split: Annotated[str, typer.Option("--split")] = "train",
+    no_masks: Annotated[bool, typer.Option("--no-masks", help="drop segmentations (box-only path)")] = False,
     workspace: WorkspaceOpt = None,
     set_: SetOpt = None,
     as_json: JsonOpt = False,
@@ -299,7 +300,7 @@ def ingest_omni3d_cmd(
     ws = _open(workspace)
     try:
         report = ingest_omni3d(ws, annotations, images, depth_dir=depth, depth_scale=depth_scale, source=source,
-                               split=split, config=ws.config(set_))
+                               split=split, config=ws.config(set_), no_masks=no_masks)
     except (IngestFormatError, FileNotFoundError, ValueError) as e:
         _fail(str(e))
     ws.refresh_catalog()
@@ -326,6 +327,64 @@ def eval_candidates_cmd(
         return
     print_rows(report["by_generator"], title="candidates vs ground truth")
     print_rows([{"step": k, **v} for k, v in report["best_of"].items()], title="best of candidates (oracle)")
+
+
+@eval_app.command("predictions")
+def eval_predictions_cmd(
+    predictions: Path,
+    gt: Annotated[Path, typer.Option("--gt", help="ground truth in Omni3D format")],
+    nms_iou: Annotated[float | None, typer.Option("--nms-iou", help="per-category 2D NMS (paper: 0.6)")] = None,
+    min_score_2d: Annotated[float, typer.Option("--min-score-2d", help="drop predictions below")] = 0.05,
+    max_dets: Annotated[int, typer.Option("--max-dets")] = 100,
+    per_category: Annotated[bool, typer.Option("--per-category")] = False,
+    as_json: JsonOpt = False,
+) -> None:
+    """AP3D, AP15/25/50, near/medium/far, centre-distance AP, mATE/mASE/mAOE, ODS, rare/common/frequent.
+
+    Example: datagen eval predictions preds.json --gt export/test.json --nms-iou 0.6 --json
+    """
+    from training.evaluation import format_report, run_evaluation, summary
+
+    for p in (predictions, gt):
+        if not p.exists():
+            _fail(f"{p}: no such file")
+    result = run_evaluation(gt, predictions, nms_iou=nms_iou, min_score_2d=min_score_2d, max_dets=max_dets)
+    if as_json:
+        print(json.dumps(summary(result)))
+    else:
+        console.print(format_report(result, per_category=per_category), highlight=False, markup=False)
+
+
+# -- export ---------------------------------------------------------------------------------------
+@app.command()
+def export(
+    split: Annotated[str, typer.Option("--split", help="train_human | train_synthetic | val | test | all")],
+    out: Annotated[Path, typer.Option("--out", help="output folder")],
+    fmt: Annotated[str, typer.Option("--format", help="omni3d | parquet | predictions")] = "omni3d",
+    copy_images: Annotated[bool, typer.Option("--copy-images", help="copy images beside the export")] = False,
+    no_depth: Annotated[bool, typer.Option("--no-depth", help="skip the depth maps")] = False,
+    workspace: WorkspaceOpt = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Export the selected boxes of one split (Omni3D JSON + depth/{split}/*.npz in mm, Parquet, or predictions).
+
+    Example: datagen export -w ws --split test --format omni3d --out exports/v1
+    """
+    from datagen.export.omni3d import ExportError, export_split
+
+    ws = _open(workspace)
+    try:
+        rep = export_split(ws, split, out, fmt=fmt, copy_images=copy_images, depth=not no_depth)
+    except ExportError as e:
+        _fail(str(e))
+    d = {"split": rep.split, "images": rep.images, "annotations": rep.annotations, "valid3D": rep.valid,
+         "ignored": rep.ignored, "depth_maps": rep.depth_maps, "files": rep.files}
+    if as_json:
+        print(json.dumps(d))
+    else:
+        print_rows([{k: v for k, v in d.items() if k != "files"}], title="export")
+        for f in rep.files:
+            console.print(f"  wrote {f}")
 
 
 # -- synthetic data and demo ----------------------------------------------------------------------

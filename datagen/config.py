@@ -46,6 +46,12 @@ class IngestConfig(BaseModel):
         "header", description="full (decode every image) | header (read size from the header) | none"
     )
     link_iou: float = Field(0.7, description="2D IoU at which two sources' boxes of one category are one object")
+    flush_rows: int = Field(100_000, gt=0, description="rows buffered in memory before a staging part is written")
+    io_threads: int = Field(8, gt=0, description="threads reading and checking image and depth files")
+    memory_limit: str = Field("2GB", description="DuckDB memory limit of the ingest commit (sorts spill to disk)")
+    annotations_per_part: int = Field(
+        500_000, gt=0, description="annotations per committed part (cut at shards; bounds commit memory)"
+    )
 
 
 register_section("workspace", WorkspaceConfig)
@@ -67,22 +73,47 @@ def _parse_value(text: str) -> Any:
         return text
 
 
+def _check_key(item: str, model: type[BaseModel], path: list[str]) -> None:
+    for i, name in enumerate(path):
+        if name not in model.model_fields:
+            where = ".".join(path[:i]) or "the section"
+            raise ConfigError(f"--set {item!r}: unknown key {name!r} in {where}; keys: {sorted(model.model_fields)}")
+        ann = model.model_fields[name].annotation
+        if i < len(path) - 1:
+            if not (isinstance(ann, type) and issubclass(ann, BaseModel)):
+                raise ConfigError(f"--set {item!r}: {name!r} has no sub-keys")
+            model = ann
+
+
 def parse_overrides(items: list[str] | None, check: bool = True) -> dict[str, dict[str, Any]]:
-    """``["translate.grid_steps=5", ...]`` -> {"translate": {"grid_steps": 5}}. Values are TOML literals,
-    falling back to plain strings. ``check`` rejects unknown sections and keys."""
+    """``["translate.grid_steps=5", "candidates.points.max_points=512"]`` -> nested dicts per section.
+    Values are TOML literals, falling back to plain strings. ``check`` rejects unknown sections and keys."""
     out: dict[str, dict[str, Any]] = {}
     for item in items or []:
         if "=" not in item or "." not in item.split("=", 1)[0]:
             raise ConfigError(f"--set expects section.key=value, got {item!r}")
         key, value = item.split("=", 1)
-        section, name = key.strip().split(".", 1)
+        section, *path = key.strip().split(".")
         if check and section not in SECTIONS:
             raise ConfigError(f"--set {item!r}: unknown section {section!r}; sections: {sorted(SECTIONS)}")
-        if check and name not in SECTIONS[section].model_fields:
-            known = sorted(SECTIONS[section].model_fields)
-            raise ConfigError(f"--set {item!r}: unknown key {name!r} in [{section}]; keys: {known}")
-        out.setdefault(section, {})[name] = _parse_value(value.strip())
+        if check:
+            try:
+                _check_key(item, SECTIONS[section], path)
+            except ConfigError as e:
+                raise ConfigError(str(e).replace("in the section", f"in [{section}]")) from None
+        node = out.setdefault(section, {})
+        for name in path[:-1]:
+            node = node.setdefault(name, {})
+        node[path[-1]] = _parse_value(value.strip())
     return out
+
+
+def _deep_update(dst: dict[str, Any], src: dict[str, Any]) -> None:
+    for k, v in src.items():
+        if isinstance(v, dict) and isinstance(dst.get(k), dict):
+            _deep_update(dst[k], v)
+        else:
+            dst[k] = v
 
 
 class Config:
@@ -130,8 +161,7 @@ def load_config(root: Path, overrides: list[str] | None = None) -> Config:
     plugins = (raw.get("workspace", {}).get("plugins") or data.get("workspace", {}).get("plugins")
                or WorkspaceConfig.model_fields["plugins"].default)
     load_plugins(plugins)
-    for section, values in parse_overrides(overrides).items():
-        data.setdefault(section, {}).update(values)
+    _deep_update(data, parse_overrides(overrides))
     env_overrides(data)
     return Config.from_dict(data, origin=str(path))
 
@@ -147,6 +177,30 @@ def env_overrides(data: dict[str, dict[str, Any]]) -> None:
                 data.setdefault(section, {})[key] = value
 
 
+def _render_model(model: BaseModel, table) -> None:
+    """Fill a tomlkit table with a model's keys, one comment each; nested models become sub-tables."""
+    dumped = model.model_dump(mode="json")
+    nested = []
+    for key, info in type(model).model_fields.items():
+        value = getattr(model, key)
+        if isinstance(value, BaseModel):
+            nested.append((key, value, info))
+            continue
+        if dumped[key] is None:
+            table.add(tomlkit.comment(f"{key} = (unset)  # {info.description or ''}"))
+            continue
+        item = tomlkit.item(dumped[key])
+        if info.description:
+            item.comment(info.description)
+        table.add(key, item)
+    for key, value, info in nested:
+        sub = tomlkit.table()
+        if info.description:
+            sub.add(tomlkit.comment(info.description))
+        _render_model(value, sub)
+        table.add(key, sub)
+
+
 def render_toml(config: Config) -> str:
     """Every section with its values and one comment per key (the field's description)."""
     doc = tomlkit.document()
@@ -157,14 +211,6 @@ def render_toml(config: Config) -> str:
         doc_line = (type(model).__doc__ or "").strip().splitlines()
         if doc_line:
             table.add(tomlkit.comment(doc_line[0]))
-        for key, info in type(model).model_fields.items():
-            dumped = model.model_dump(mode="json")[key]
-            if dumped is None:
-                table.add(tomlkit.comment(f"{key} = (unset)  # {info.description or ''}"))
-                continue
-            item = tomlkit.item(dumped)
-            if info.description:
-                item.comment(info.description)
-            table.add(key, item)
+        _render_model(model, table)
         doc.add(name, table)
     return tomlkit.dumps(doc)

@@ -1,62 +1,95 @@
 """`datagen demo`: synthetic scenes -> ingest -> every stage -> a summary table.
 
 The embedded default needs no data and no models: scenes come from `datagen synth --preset eval`,
-depth is the synthetic sensor's, and every stage runs its CPU path.
+depth is the synthetic sensor's, and every stage runs its CPU path. Three workspaces are built
+from the same scene layouts — with masks, box-only (masks withheld), and with LiDAR-like sparse
+depth — so the summary shows candidate quality on each path against the ground truth.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 from rich.console import Console
 from rich.table import Table
 
-from datagen.engine import pipeline_order, run_stages
+from datagen.engine import RunReport, pipeline_order, run_stages
 from datagen.store import Workspace
+
+VARIANTS = (("masks", "synth", False), ("box-only", "synth", True), ("sparse depth", "synth-sparse", False))
+
+
+@dataclass
+class VariantResult:
+    name: str
+    ws: Workspace
+    report: RunReport
+    evaluation: dict
+
+
+def build_workspace(root: Path, synth_dir: Path, no_masks: bool = False, overrides: list[str] | None = None,
+                    workers: int | None = None, progress: bool = False) -> tuple[Workspace, RunReport]:
+    """Ingest a synth scene set (COCO 2D + Omni3D GT and depth) and run every stage on it."""
+    from datagen.ingest import ingest_coco, ingest_omni3d
+
+    ws = Workspace.init(root, overrides)
+    ingest_coco(ws, synth_dir / "coco.json", synth_dir, source="synth", no_masks=no_masks)
+    ingest_omni3d(ws, synth_dir / "omni3d.json", synth_dir, depth_dir=synth_dir / "depth", no_masks=no_masks)
+    report = run_stages(ws, pipeline_order(), overrides, workers=workers, progress=progress)
+    return ws, report
 
 
 def run_demo(directory: Path, scenes: int = 6, seed: int = 0, workers: int | None = None,
              console: Console | None = None) -> int:
-    """Build (or resume) a demo workspace in ``directory``; returns the exit code."""
-    from datagen.ingest import ingest_coco, ingest_omni3d
+    """Build (or resume) the demo workspaces in ``directory``; returns the exit code."""
+    from datagen.evaluation.candidates import evaluate_candidates
     from datagen.synth import generate_scenes
 
     console = console or Console()
     directory = Path(directory)
-    synth_dir = directory / "synth"
-    if not (synth_dir / "omni3d.json").exists():
-        console.rule("synthesizing scenes")
-        summary = generate_scenes(synth_dir, scenes, seed, preset="eval")
-        console.print({k: summary[k] for k in summary if k in ("images", "objects", "preset", "categories")})
-    ws = Workspace.init(directory / "ws")
-    console.rule("ingest")
-    r1 = ingest_coco(ws, synth_dir / "coco.json", synth_dir, source="synth")
-    r2 = ingest_omni3d(ws, synth_dir / "omni3d.json", synth_dir, depth_dir=synth_dir / "depth")
-    console.print(f"coco.json: +{r1.images_added} images, +{r1.annotations_added} annotations; "
-                  f"omni3d.json: +{r2.annotations_added} annotations ({r2.annotations_linked} linked to the 2D ones)")
-    console.rule("stages")
-    report = run_stages(ws, pipeline_order(), workers=workers, progress=True)
-    print_summary(ws, report, console)
-    return 0 if report.ok else 1
+    for sub, sparse in (("synth", False), ("synth-sparse", True)):
+        if not (directory / sub / "omni3d.json").exists():
+            console.rule(f"synthesizing {scenes} scenes ({'sparse' if sparse else 'dense'} depth, preset eval)")
+            s = generate_scenes(directory / sub, scenes, seed, sparse_depth=sparse, preset="eval")
+            console.print(f"{s['counts']['images']} images, {s['counts']['annotations']} objects, "
+                          f"{s['share_occluded']:.0%} occluded, {s['share_truncated']:.0%} truncated")
+    results = []
+    for name, sub, no_masks in VARIANTS:
+        console.rule(f"workspace: {name}")
+        ws, report = build_workspace(directory / f"ws-{sub}{'-boxonly' if no_masks else ''}", directory / sub,
+                                     no_masks=no_masks, workers=workers, progress=True)
+        results.append(VariantResult(name, ws, report, evaluate_candidates(ws)))
+    print_summary(results, console)
+    return 0 if all(r.report.ok for r in results) else 1
 
 
-def print_summary(ws: Workspace, report, console: Console) -> None:
-    counts = ws.query(
+def print_summary(results: list[VariantResult], console: Console) -> None:
+    first = results[0]
+    counts = first.ws.query(
         "SELECT (SELECT count(*) FROM images) AS images, (SELECT count(*) FROM annotations) AS annotations,"
         " (SELECT count(*) FROM objects) AS objects, (SELECT count(*) FROM categories) AS categories,"
         " (SELECT count(*) FROM errors) AS errors"
     ).to_pylist()[0]
-    t = Table(title=f"datagen demo — workspace {ws.root}")
-    t.add_column("stage")
-    t.add_column("shards run / skipped / failed", justify="right")
-    t.add_column("rows", justify="right")
-    t.add_column("errors", justify="right")
-    t.add_column("seconds", justify="right")
-    for s in report.stages:
+    t = Table(title=f"datagen demo — stages ({first.name} workspace {first.ws.root})")
+    for col in ("stage", "shards run / skipped / failed", "rows", "errors", "seconds"):
+        t.add_column(col, justify="left" if col == "stage" else "right")
+    for s in first.report.stages:
         t.add_row(s.stage, f"{s.shards_run} / {s.shards_skipped} / {s.shards_failed}", str(s.rows), str(s.errors),
                   f"{s.seconds:.1f}")
     console.print(t)
     console.print("  ".join(f"{k}: {v}" for k, v in counts.items()))
-    for s in report.stages:
+    for s in first.report.stages:
         for line in s.summary.get("lines", []):
             console.print(f"  {s.stage}: {line}")
+    q = Table(title="candidate quality vs ground truth (3D IoU; refined = after translate + rotate)")
+    for col in ("workspace", "generator", "step", "n", "median IoU", "IoU≥0.25", "IoU≥0.5", "yaw err°"):
+        q.add_column(col, justify="left" if col in ("workspace", "generator", "step") else "right")
+    for r in results:
+        for row in r.evaluation["by_generator"]:
+            if row["step"] not in ("raw", "rotated"):
+                continue
+            q.add_row(r.name, row["generator"], "refined" if row["step"] == "rotated" else "raw", str(row["n"]),
+                      f"{row['median_iou']:.3f}", f"{row['acc25']:.0%}", f"{row['acc50']:.0%}",
+                      f"{row['yaw_err_deg']:.1f}")
+    console.print(q)

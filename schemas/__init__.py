@@ -2,6 +2,14 @@
 
 from schemas.arrow import arrow_schema, columns_to_table, rows_to_table
 from schemas.base import TABLES, Row, table_model
+from schemas.candidates import (
+    CandidateRow,
+    FilterResultRow,
+    ObjectPointsRow,
+    RawCandidateRow,
+    RotatedCandidateRow,
+    TranslatedCandidateRow,
+)
 from schemas.core import (
     AnnotationRow,
     CategorySourceRow,
@@ -14,8 +22,21 @@ from schemas.core import (
     StageRunRow,
 )
 from schemas.geometry import GeometryRow, GravitySource, KSource
+from schemas.priors import PriorOrigin, SizeClass, SizePriorRow  # noqa: F401
+from schemas.sampling import SplitCategoryRow  # noqa: F401
+from schemas.selection import Quality, SelectionMethod, SelectionRow, SplitRow
 
 __all__ = [
+    "Quality",
+    "SelectionMethod",
+    "SelectionRow",
+    "SplitRow",
+    "CandidateRow",
+    "FilterResultRow",
+    "ObjectPointsRow",
+    "RawCandidateRow",
+    "RotatedCandidateRow",
+    "TranslatedCandidateRow",
     "TABLES",
     "AnnotationRow",
     "CategorySourceRow",

@@ -56,8 +56,10 @@ def arrow_type(annotation: typing.Any, metadata: list | None = None) -> tuple[pa
         return t, True
     if origin is list:
         (item,) = typing.get_args(annotation)
-        item_type, item_nullable = arrow_type(item)
-        field = pa.field("item", item_type, nullable=item_nullable)
+        item_type, _ = arrow_type(item)
+        # Items are nullable in Arrow terms: a null list slot (an Optional vector) has null children,
+        # which casts reject under a non-null item. pydantic validates the items themselves.
+        field = pa.field("item", item_type, nullable=True)
         n = _fixed_len(metadata)
         return (pa.list_(field, n) if n is not None else pa.list_(field)), False
     if origin is dict:

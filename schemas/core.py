@@ -19,7 +19,10 @@ class Source(enum.StrEnum):
 
 
 class ImageRow(Row):
-    """One image file. Keyed by file identity: COCO and LVIS rows of the same file share it."""
+    """One image file. Keyed by file identity: COCO and LVIS rows of the same file share it.
+
+    What a source says about the camera or depth of the image (K, gravity, a depth map) lives in
+    ``image_sources``, so a later source (an Omni3D file with depth for COCO images) adds it."""
 
     table_name = "images"
     primary_key = ("image_id",)
@@ -32,11 +35,7 @@ class ImageRow(Row):
     height: int
     shard: int = Field(description="shard number, assigned at ingest; never changes")
     ingest_batch: str
-    K_px: Mat3 | None = Field(None, description="intrinsics from the dataset, pixels of the original image")
     exif_focal_px: float | None = Field(None, description="focal length in pixels from EXIF, when present")
-    gravity_cam: Vec3 | None = Field(None, description="down direction in the camera frame from the dataset")
-    depth_path: str | None = Field(None, description="sensor depth map file from the dataset")
-    depth_scale: float | None = Field(None, description="multiplier turning depth file values into metres")
     scene: str | None = None
 
 
@@ -54,6 +53,10 @@ class ImageSourceRow(Row):
     file_name: str
     not_exhaustive_category_ids: list[str] = Field(default_factory=list)
     neg_category_ids: list[str] = Field(default_factory=list)
+    K_px: Mat3 | None = Field(None, description="intrinsics from this source, pixels of the original image")
+    gravity_cam: Vec3 | None = Field(None, description="down direction in the camera frame from this source")
+    depth_path: str | None = Field(None, description="sensor depth map file from this source")
+    depth_scale: float | None = Field(None, description="multiplier turning depth file values into metres")
     shard: int
     ingest_batch: str
 

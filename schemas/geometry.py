@@ -41,4 +41,6 @@ class GeometryRow(Row):
     gravity_cam: Vec3 = Field(description="unit down vector in the camera frame")
     gravity_source: GravitySource
     gravity_inliers: int | None = Field(None, description="floor-plane RANSAC inliers when estimated")
+    floor_normal: Vec3 | None = Field(None, description="floor plane normal (pointing down), when found")
+    floor_offset_m: float | None = Field(None, description="floor plane: floor_normal . x = offset (camera height)")
     valid_depth_share: float = Field(description="share of working-resolution pixels with a depth value")

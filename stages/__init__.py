@@ -1,3 +1,5 @@
-"""Pipeline stages, one module each. Importing this package registers them (in pipeline order)."""
+"""Pipeline stages, one module each. Importing this package registers them (in pipeline order) and the
+derived views (ingest views first: later views read them)."""
 
-from stages import geometry  # noqa: F401
+from datagen.ingest import views as _ingest_views  # noqa: F401
+from stages import candidates, geometry, refine, rules, select, views  # noqa: F401

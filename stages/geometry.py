@@ -16,6 +16,7 @@ import hashlib
 import io
 import os
 import uuid
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -48,9 +49,26 @@ register_section("geometry", GeometryConfig)
 
 def load_sensor_depth(path: str, scale: float | None) -> np.ndarray:
     """Depth file -> float32 metres (H, W); 0 where there is no measurement."""
-    from datagen.ingest.depth_files import read_depth_m
+    from datagen.ingest.depth_files import load_depth_m
 
-    return read_depth_m(path, scale)
+    return load_depth_m(Path(path), scale if scale is not None else 0.001)
+
+
+FACTS = ("K_px", "gravity_cam", "depth_path", "depth_scale")
+
+
+def merge_source_facts(sources: list[dict]) -> dict[str, dict[str, Any]]:
+    """image_id -> camera/depth facts, each the first one given over the image's sources in ingest order
+    (so COCO images gain the depth and K of an Omni3D file ingested later)."""
+    out: dict[str, dict[str, Any]] = {}
+    for r in sorted(sources, key=lambda r: (r["image_id"], r["ingest_batch"], r["source"])):
+        f = out.setdefault(r["image_id"], dict.fromkeys(FACTS))
+        if f["depth_path"] is None and r.get("depth_path"):
+            f["depth_path"], f["depth_scale"] = r["depth_path"], r.get("depth_scale")
+        for k in ("K_px", "gravity_cam"):
+            if f[k] is None and r.get(k) is not None:
+                f[k] = r[k]
+    return out
 
 
 def save_depth_artifact(ws: Workspace, depth_m: np.ndarray) -> str:
@@ -71,7 +89,7 @@ def save_depth_artifact(ws: Workspace, depth_m: np.ndarray) -> str:
 class GeometryStage(ShardStage):
     name = "geometry"
     version = 1
-    inputs = ("images",)
+    inputs = ("images", "image_sources")
     outputs = (GeometryRow,)
     config_section = "geometry"
 
@@ -84,8 +102,9 @@ class GeometryStage(ShardStage):
             )
 
     def items(self, inputs, config):
+        facts = merge_source_facts(inputs["image_sources"].to_pylist())
         for r in inputs["images"].to_pylist():
-            yield r["image_id"], r
+            yield r["image_id"], {**r, **facts.get(r["image_id"], {})}
 
     def process(self, image: dict[str, Any], config: Config) -> list[GeometryRow]:
         cfg: GeometryConfig = config["geometry"]  # type: ignore[assignment]
@@ -96,7 +115,8 @@ class GeometryStage(ShardStage):
                 f"{image['file_path']} ({image['image_id']}): no depth map; the sensor backend needs one "
                 "(datagen ingest omni3d --depth DIR)",
             )
-        depth = load_sensor_depth(image["depth_path"], image.get("depth_scale"))
+        # Missing measurements are stored as 0 (NaN would leak into exports and sums).
+        depth = np.nan_to_num(load_sensor_depth(image["depth_path"], image.get("depth_scale")), nan=0.0)
         h, w = depth.shape
         sx, sy = w / image["width"], h / image["height"]
 
@@ -110,25 +130,33 @@ class GeometryStage(ShardStage):
             K0, k_source = default_intrinsics(image["width"], image["height"]), "default"
         K = scale_intrinsics(K0, sx, sy)
 
-        inliers = None
-        if cfg.use_dataset_gravity and image.get("gravity_cam") is not None:
-            g, g_source = np.asarray(image["gravity_cam"], dtype=np.float64), "dataset"
+        # The floor plane gives gravity when the dataset has none, and tells the fitters where the
+        # floor is (objects standing on it extend down to it) in every case.
+        inliers, floor_normal, floor_offset = None, None, None
+        g_data = image.get("gravity_cam") if cfg.use_dataset_gravity else None
+        if cfg.estimate_gravity or g_data is not None:
+            approx = np.asarray(g_data, dtype=np.float64) if g_data is not None else np.array([0.0, 1.0, 0.0])
+            pts, _ = backproject_depth(depth, K, stride=max(1, cfg.gravity_stride))
+            normal, offset, n_in = fit_ground_plane_ransac(
+                pts, approx_down=approx, max_angle_deg=cfg.gravity_max_angle_deg,
+                distance_threshold=cfg.gravity_distance_m, iterations=cfg.gravity_iterations,
+                rng=rng_for(config.workspace.seed, image["image_id"]),
+            )
+            inliers = int(n_in)
+            if n_in >= cfg.min_floor_inliers and np.isfinite(offset):
+                floor_normal, floor_offset = [float(x) for x in normal], float(offset)
+        if g_data is not None:
+            g, g_source = np.asarray(g_data, dtype=np.float64), "dataset"
+        elif floor_normal is not None:
+            g, g_source = np.asarray(floor_normal), "estimated"
         else:
             g, g_source = np.array([0.0, 1.0, 0.0]), "upright"
-            if cfg.estimate_gravity:
-                pts, _ = backproject_depth(depth, K, stride=max(1, cfg.gravity_stride))
-                normal, _, n_in = fit_ground_plane_ransac(
-                    pts, max_angle_deg=cfg.gravity_max_angle_deg, distance_threshold=cfg.gravity_distance_m,
-                    iterations=cfg.gravity_iterations, rng=rng_for(config.workspace.seed, image["image_id"]),
-                )
-                inliers = int(n_in)
-                if n_in >= cfg.min_floor_inliers:
-                    g, g_source = normal, "estimated"
         g = g / np.linalg.norm(g)
         valid = float(np.mean(np.isfinite(depth) & (depth > 0)))
         return [GeometryRow(
             image_id=image["image_id"], shard=image["shard"], depth_artifact=save_depth_artifact(ws, depth),
             depth_backend=cfg.depth_backend, working_width=w, working_height=h, working_scale=float(sx),
             K_px=K.tolist(), K_source=k_source, gravity_cam=g.tolist(), gravity_source=g_source,
-            gravity_inliers=inliers, valid_depth_share=valid,
+            gravity_inliers=inliers, floor_normal=floor_normal, floor_offset_m=floor_offset,
+            valid_depth_share=valid,
         )]

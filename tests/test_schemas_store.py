@@ -50,7 +50,7 @@ def test_arrow_schema_maps_every_kind_of_field():
     assert isinstance(s.field("vec").type, pa.FixedSizeListType) and s.field("vec").type.list_size == 3
     mat = s.field("mat").type
     assert mat.list_size == 3 and mat.value_type.list_size == 3
-    assert s.field("tags").type == pa.list_(pa.field("item", pa.string(), nullable=False))
+    assert s.field("tags").type == pa.list_(pa.string()) and not s.field("tags").nullable
     assert pa.types.is_struct(s.field("inner").type) and s.field("inner").nullable
     assert pa.types.is_map(s.field("scores").type)
 

@@ -105,7 +105,10 @@ class RotateConfig(BaseModel):
         5, ge=0, description="(ours) offsets of a second grid spanning +-one coarse step around the best; 0 = none"
     )
     min_improvement: float = Field(
-        1e-4, ge=0.0, description="(ours) loss decrease a yaw change must bring to be kept"
+        0.03,
+        ge=0.0,
+        description="(ours) loss decrease a yaw change must bring to be kept; smaller gains traded good RANSAC "
+        "yaws for worse ones on synth (1e-4 raised the median yaw error from 1.9 to 7 degrees)",
     )
     retranslate: Literal["none", "lbfgs"] = Field(
         "lbfgs", description="(ours) re-optimise the centre (L-BFGS-B, no grid) at the chosen yaw"

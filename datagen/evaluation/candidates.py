@@ -1,0 +1,107 @@
+"""`datagen eval candidates`: candidate quality against ground-truth boxes (omni3d ingest, synth).
+
+Per generator and step (raw, translated, rotated): median and mean 3D IoU, share with IoU >= 0.25
+and >= 0.5, centre error relative to GT depth, per-axis relative size error, canonical yaw error,
+and the best-of-candidates oracle (max IoU over the real generators of an object); also per
+category. Everything is computed over whole columns (exact oriented 3D IoU, vectorised).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+
+from datagen.geometry.boxes import canonicalize, yaw_of
+from datagen.geometry.iou import iou_3d
+from datagen.store import Workspace
+
+EVAL_SQL = """
+SELECT c.candidate_id, c.annotation_id, c.generator, c.step, o.category_id,
+       c.center_cam, c.dimensions, c.R_cam,
+       o.gt_box3d.center_cam AS gt_center, o.gt_box3d.dimensions AS gt_dims, o.gt_box3d.R_cam AS gt_R,
+       (o.mask_rle IS NOT NULL) AS has_mask
+FROM candidates c JOIN objects o USING (annotation_id)
+WHERE o.gt_box3d IS NOT NULL
+"""
+
+STEPS = ("raw", "translated", "rotated")
+
+
+def _np(col: pa.ChunkedArray, shape: tuple[int, ...]) -> np.ndarray:
+    arr = col.combine_chunks()
+    while isinstance(arr.type, pa.FixedSizeListType | pa.ListType):
+        arr = arr.flatten()
+    return np.asarray(arr.to_numpy(zero_copy_only=False), dtype=np.float64).reshape((len(col), *shape))
+
+
+def candidate_errors(t: pa.Table) -> dict[str, np.ndarray]:
+    """Per-candidate IoU and errors for a table of candidates with their GT (EVAL_SQL columns)."""
+    c, d, R = _np(t["center_cam"], (3,)), _np(t["dimensions"], (3,)), _np(t["R_cam"], (3, 3))
+    gc, gd, gR = _np(t["gt_center"], (3,)), _np(t["gt_dims"], (3,)), _np(t["gt_R"], (3, 3))
+    iou = iou_3d(c, d, R, gc, gd, gR)
+    depth = np.maximum(np.abs(gc[:, 2]), 1e-6)
+    center_rel = np.linalg.norm(c - gc, axis=1) / depth
+    cd, cR = canonicalize(d, R)
+    gcd, gcR = canonicalize(gd, gR)
+    size_err = np.mean(np.abs(cd - gcd) / np.maximum(gcd, 1e-6), axis=1)
+    dyaw = np.abs(yaw_of(cR) - yaw_of(gcR)) % np.pi
+    yaw_err = np.degrees(np.minimum(dyaw, np.pi - dyaw))
+    return {"iou": iou, "center_err_rel": center_rel, "size_err": size_err, "yaw_err_deg": yaw_err}
+
+
+def _summary(iou: np.ndarray, extra: dict[str, np.ndarray] | None = None) -> dict[str, Any]:
+    out: dict[str, Any] = {
+        "n": int(iou.size),
+        "median_iou": float(np.median(iou)) if iou.size else None,
+        "mean_iou": float(np.mean(iou)) if iou.size else None,
+        "acc25": float(np.mean(iou >= 0.25)) if iou.size else None,
+        "acc50": float(np.mean(iou >= 0.5)) if iou.size else None,
+    }
+    for k, v in (extra or {}).items():
+        out[k] = float(np.median(v)) if v.size else None
+    return out
+
+
+def evaluate_candidates(ws: Workspace, evaluation_only: frozenset[str] = frozenset({"tight_pca_baseline"}),
+                        masks: str = "all") -> dict[str, Any]:
+    """The JSON report of `datagen eval candidates`. ``masks``: all | with_mask | box_only."""
+    t = ws.query(EVAL_SQL)
+    if masks != "all":
+        want = masks == "with_mask"
+        t = t.filter(pc.equal(t["has_mask"], want))
+    if t.num_rows == 0:
+        return {"by_generator": [], "best_of": {}, "by_category": [], "n_objects": 0}
+    err = candidate_errors(t)
+    gen = np.asarray(t["generator"].to_pylist(), dtype=object)
+    step = np.asarray(t["step"].to_pylist(), dtype=object)
+    cat = np.asarray(t["category_id"].to_pylist(), dtype=object)
+    ann = np.asarray(t["annotation_id"].to_pylist(), dtype=object)
+    by_gen = []
+    for g in sorted(set(gen)):
+        for s in STEPS:
+            m = (gen == g) & (step == s)
+            if m.any():
+                extra = {k: err[k][m] for k in ("center_err_rel", "size_err", "yaw_err_deg")}
+                by_gen.append({"generator": g, "step": s, **_summary(err["iou"][m], extra)})
+    best_of: dict[str, Any] = {}
+    real = ~np.isin(gen, list(evaluation_only))
+    for s in STEPS:
+        m = real & (step == s)
+        if not m.any():
+            continue
+        # Max IoU per annotation over the real generators: the oracle a perfect selector reaches.
+        order = np.lexsort((-err["iou"][m], ann[m]))
+        a_sorted = ann[m][order]
+        first = np.r_[True, a_sorted[1:] != a_sorted[:-1]]
+        best_of[s] = _summary(err["iou"][m][order][first])
+    by_cat = []
+    final = step == "rotated"
+    for g in sorted(set(gen[final])):
+        for k in sorted(set(cat[final & (gen == g)])):
+            m = final & (gen == g) & (cat == k)
+            by_cat.append({"category": k, "generator": g, "step": "rotated", **_summary(err["iou"][m])})
+    return {"by_generator": by_gen, "best_of": best_of, "by_category": by_cat,
+            "n_objects": int(len(set(ann)))}

@@ -1,0 +1,339 @@
+"""`datagen export`: the selected boxes in the Omni3D format detectors train on (or Parquet, or predictions).
+
+Splits: ``val`` / ``test`` come from the ``splits`` table (`datagen sample`); every other image is
+train — ``train_human`` when any of its annotations has a human selection, else ``train_synthetic``
+— and ``all`` is everything. An image in val/test never appears in a train split: images are keyed
+by file identity, and the exporter checks the file keys of train against val/test again.
+
+Every liftable object of an exported image is written. One whose ``annotation_status`` says
+ignore3D (no surviving candidate, or rated unacceptable), or that Omni3D's own ``is_ignore`` rules
+would drop, is exported with its real 2D box, ``valid3D: false``, ``ignore3D: 1`` and its reasons,
+so every annotation marked valid passes Omni3D's loader. Crowd annotations are exported as ignore
+regions. Unknown values are −1, never 0. Ids are dense integers over the sorted string ids, kept
+beside them as ``datagen_id``; categories get one id map per export.
+
+The writer streams: rows come from DuckDB in batches and are written as they arrive, so memory
+does not grow with the export.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+
+from datagen.geometry.boxes import box_corners
+from datagen.geometry.camera import default_intrinsics, project_boxes, scale_intrinsics
+from datagen.store import Workspace
+from schemas.omni3d import omni3d_ignore_reasons
+
+SPLITS = ("train_human", "train_synthetic", "val", "test", "all")
+BATCH = 50_000
+UNKNOWN3 = [-1.0, -1.0, -1.0]
+
+
+class ExportError(RuntimeError):
+    pass
+
+
+@dataclass
+class ExportReport:
+    split: str
+    out: Path
+    images: int = 0
+    annotations: int = 0
+    valid: int = 0
+    ignored: int = 0
+    depth_maps: int = 0
+    files: list[str] = field(default_factory=list)
+
+
+def split_images_sql(split: str) -> str:
+    """SQL selecting (image_id) of one split."""
+    human = "SELECT DISTINCT o.image_id FROM selections s JOIN objects o USING (annotation_id) WHERE s.method = 'human'"
+    if split in ("val", "test"):
+        return f"SELECT image_id FROM splits WHERE split = '{split}'"
+    if split == "all":
+        return "SELECT image_id FROM images"
+    train = "SELECT image_id FROM images WHERE image_id NOT IN (SELECT image_id FROM splits)"
+    if split == "train_human":
+        return f"{train} AND image_id IN ({human})"
+    if split == "train_synthetic":
+        return f"{train} AND image_id NOT IN ({human})"
+    raise ExportError(f"unknown split {split!r}; choose one of {', '.join(SPLITS)}")
+
+
+def _prepare(con, split: str) -> None:
+    con.execute(f"CREATE OR REPLACE TEMP TABLE export_images AS SELECT image_id FROM ({split_images_sql(split)})")
+    if split.startswith("train"):
+        leak = con.execute(
+            "SELECT count(*) FROM images i JOIN export_images e USING (image_id) WHERE i.file_key IN "
+            "(SELECT i2.file_key FROM splits s JOIN images i2 USING (image_id))").fetchone()[0]
+        if leak:
+            raise ExportError(f"{leak} {split} images share a file with val/test images; refusing to export")
+    con.execute("""
+        CREATE OR REPLACE TEMP TABLE export_image_ids AS
+        SELECT image_id, CAST(row_number() OVER (ORDER BY image_id) AS BIGINT) AS int_id FROM export_images""")
+    con.execute("""
+        CREATE OR REPLACE TEMP TABLE export_categories AS
+        SELECT category_id, CAST(row_number() OVER (ORDER BY category_id) AS BIGINT) AS int_id FROM (
+          SELECT DISTINCT a.category_id FROM annotations a JOIN export_images USING (image_id))""")
+
+
+IMAGES_SQL = """
+SELECT e.int_id, i.image_id, i.file_path, i.width, i.height, g.K_px AS K_work, g.working_width,
+       g.working_height, g.depth_artifact, (SELECT min(source) FROM image_sources s WHERE s.image_id = i.image_id)
+       AS source
+FROM export_image_ids e JOIN images i USING (image_id) LEFT JOIN geometry g USING (image_id)
+ORDER BY e.int_id
+"""
+
+ANNOTATIONS_SQL = """
+SELECT a.annotation_id, CAST(row_number() OVER (ORDER BY a.annotation_id) AS BIGINT) AS ann_int_id,
+       e.int_id AS image_int_id, i.width, i.height, c.int_id AS category_int_id, a.category_id,
+       a.bbox_xyxy, a.iscrowd, a.mask_rle, a.source,
+       st.ignore3D, st.reasons, s.method, s.quality, s.candidate_id,
+       cand.generator, cand.center_cam, cand.dimensions, cand.R_cam, cand.occlusion_ratio, cand.n_points,
+       g.K_px AS K_work, g.working_width
+FROM annotations a
+JOIN export_image_ids e USING (image_id)
+JOIN images i USING (image_id)
+JOIN export_categories c USING (category_id)
+LEFT JOIN geometry g USING (image_id)
+LEFT JOIN annotation_status st USING (annotation_id)
+LEFT JOIN selected s USING (annotation_id)
+LEFT JOIN candidates_rotated cand ON cand.candidate_id = s.candidate_id
+WHERE a.link_to IS NULL
+ORDER BY a.annotation_id
+"""
+
+
+def original_K(row: dict[str, Any]) -> np.ndarray:
+    """K of the original image: the geometry stage's (the dataset's, EXIF or default) scaled back to the
+    original resolution; the default when the image has no geometry row."""
+    if row.get("K_work") is not None:
+        s = row["working_width"] / row["width"]
+        return scale_intrinsics(np.asarray(row["K_work"]), 1.0 / s, 1.0 / s)
+    return default_intrinsics(row["width"], row["height"])
+
+
+def _batches(con, sql: str) -> Iterator[pa.RecordBatch]:
+    yield from con.sql(sql).to_arrow_reader(BATCH)
+
+
+def _rle_area(rle: str | None, h: int, w: int) -> int:
+    if not rle:
+        return -1
+    from pycocotools import mask as mask_utils
+
+    return int(mask_utils.area({"size": [h, w], "counts": rle.encode()}))
+
+
+def annotation_records(batch: pa.RecordBatch) -> Iterator[dict[str, Any]]:
+    """Omni3D annotation dicts for one batch; projection is vectorised over the batch."""
+    rows = batch.to_pylist()
+    has_box = np.array([r["candidate_id"] is not None and r["center_cam"] is not None for r in rows], dtype=bool)
+    proj = None
+    if has_box.any():
+        idx = np.flatnonzero(has_box)
+        center = np.array([rows[i]["center_cam"] for i in idx], dtype=np.float64)
+        dims = np.array([rows[i]["dimensions"] for i in idx], dtype=np.float64)
+        R = np.array([rows[i]["R_cam"] for i in idx], dtype=np.float64)
+        K = np.stack([original_K({"K_work": rows[i]["K_work"],
+                                  "working_width": rows[i]["working_width"], "width": rows[i]["width"],
+                                  "height": rows[i]["height"]}) for i in idx])
+        sizes = np.array([[rows[i]["width"], rows[i]["height"]] for i in idx], dtype=np.float64)
+        p = project_boxes(center, dims, R, K, sizes)
+        corners = box_corners(center, dims, R)
+        proj = {int(i): (p.unclipped_xyxy[k], p.clipped_xyxy[k], bool(p.behind_camera[k]),
+                         float(p.outside_fraction[k]), corners[k]) for k, i in enumerate(idx)}
+    for n, r in enumerate(rows):
+        reasons = list(r["reasons"] or [])
+        ignore = bool(r["ignore3D"]) if r["ignore3D"] is not None else True
+        if r["iscrowd"]:
+            ignore, reasons = True, ["iscrowd"]
+        elif r["ignore3D"] is None:
+            reasons = reasons or ["not_lifted"]
+        rec: dict[str, Any] = {
+            "id": r["ann_int_id"], "image_id": r["image_int_id"], "category_id": r["category_int_id"],
+            "category_name": r["category_id"], "bbox2D_tight": [float(v) for v in r["bbox_xyxy"]],
+            "segmentation_pts": _rle_area(r["mask_rle"], r["height"], r["width"]),
+            "lidar_pts": int(r["n_points"]) if r["n_points"] is not None else -1, "depth_error": -1,
+            "human_quality": r["quality"] if r["method"] == "human" else None,
+            "source_model": r["generator"], "datagen_id": r["annotation_id"], "source": r["source"],
+        }
+        if n in (proj or {}) and not r["iscrowd"]:
+            unclipped, clipped, behind, outside, corners = proj[n]
+            rec.update({
+                "center_cam": [float(v) for v in r["center_cam"]], "dimensions": [float(v) for v in r["dimensions"]],
+                "R_cam": [[float(v) for v in row] for row in r["R_cam"]],
+                "bbox3D_cam": np.round(corners, 6).tolist(),
+                "bbox2D_proj": [float(v) for v in np.nan_to_num(unclipped, nan=-1.0)],
+                "bbox2D_trunc": [float(v) for v in np.nan_to_num(clipped, nan=-1.0)],
+                "behind_camera": behind, "truncation": outside,
+                "visibility": float(1.0 - r["occlusion_ratio"]) if r["occlusion_ratio"] is not None else -1.0,
+            })
+        else:
+            ignore = True
+            rec.update({"center_cam": UNKNOWN3, "dimensions": UNKNOWN3, "R_cam": [UNKNOWN3] * 3,
+                        "bbox3D_cam": [UNKNOWN3] * 8, "bbox2D_proj": [-1.0] * 4, "bbox2D_trunc": [-1.0] * 4,
+                        "behind_camera": False, "truncation": -1.0, "visibility": -1.0})
+        if not ignore:
+            rec["valid3D"] = True
+            omni = omni3d_ignore_reasons(rec, r["height"])
+            if omni:
+                ignore = True
+                reasons = reasons + [f"omni3d:{w}" for w in omni]
+        rec["valid3D"] = not ignore
+        rec["ignore3D"] = int(ignore)
+        rec["ignore_reasons"] = sorted(set(reasons)) if ignore else []
+        yield rec
+
+
+class _JsonArrayWriter:
+    def __init__(self, fh):
+        self.fh = fh
+        self.first = True
+
+    def write(self, obj: Any) -> None:
+        self.fh.write(("" if self.first else ",\n") + json.dumps(obj, separators=(",", ":")))
+        self.first = False
+
+
+def export_split(ws: Workspace, split: str, out_dir: Path, fmt: str = "omni3d", copy_images: bool = False,
+                 depth: bool = True) -> ExportReport:
+    """Write one split. fmt: omni3d (JSON) | parquet | predictions."""
+    if fmt not in ("omni3d", "parquet", "predictions"):
+        raise ExportError(f"unknown format {fmt!r}: omni3d | parquet | predictions")
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    report = ExportReport(split, out_dir)
+    con = ws.connect()
+    try:
+        con.execute("SET preserve_insertion_order = true")
+        _prepare(con, split)
+        categories = [{"id": int(i), "name": c} for c, i in con.execute(
+            "SELECT category_id, int_id FROM export_categories ORDER BY int_id").fetchall()]
+        if fmt == "predictions":
+            return _export_predictions(con, out_dir, split, report)
+        tmp = out_dir / f".{split}.{fmt}.partial"
+        final = out_dir / (f"{split}.json" if fmt == "omni3d" else f"{split}")
+        if fmt == "parquet":
+            return _export_parquet(ws, con, final, categories, report, depth)
+        with open(tmp, "w") as fh:
+            fh.write('{"info":' + json.dumps({"name": "datagen export", "split": split, "id": split,
+                                              "version": "1", "source": "datagen"}) + ',\n"categories":')
+            fh.write(json.dumps(categories) + ',\n"images":[\n')
+            w = _JsonArrayWriter(fh)
+            for batch in _batches(con, IMAGES_SQL):
+                for r in batch.to_pylist():
+                    K = original_K(r)
+                    w.write({"id": r["int_id"], "dataset_id": r["source"], "file_path": _image_path(r, out_dir,
+                             copy_images), "width": r["width"], "height": r["height"], "K": K.tolist(),
+                             "src_90_rotate": 0, "src_flagged": False, "datagen_id": r["image_id"]})
+                    report.images += 1
+                    if depth and r["depth_artifact"]:
+                        _write_depth(ws, r, out_dir / "depth" / split)
+                        report.depth_maps += 1
+            fh.write('\n],\n"annotations":[\n')
+            w = _JsonArrayWriter(fh)
+            for batch in _batches(con, ANNOTATIONS_SQL):
+                for rec in annotation_records(batch):
+                    w.write(rec)
+                    report.annotations += 1
+                    report.valid += rec["valid3D"]
+            fh.write("\n]}\n")
+        tmp.replace(final)
+        report.ignored = report.annotations - report.valid
+        report.files.append(str(final))
+        return report
+    finally:
+        con.close()
+
+
+def _image_path(r: dict, out_dir: Path, copy: bool) -> str:
+    src = Path(r["file_path"])
+    if not copy:
+        return str(src)
+    dst = out_dir / "images" / f"{r['int_id']}{src.suffix}"
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    if not dst.exists():
+        shutil.copyfile(src, dst)
+    return str(dst.relative_to(out_dir))
+
+
+def _write_depth(ws: Workspace, r: dict, folder: Path) -> None:
+    import cv2
+
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / f"{r['source']}_{r['int_id']}.npz"
+    if path.exists():
+        return
+    d = np.load(ws.abspath(r["depth_artifact"]))
+    if d.shape != (r["height"], r["width"]):
+        d = cv2.resize(d, (r["width"], r["height"]), interpolation=cv2.INTER_NEAREST)
+    tmp = folder / f".{path.stem}.partial.npz"
+    np.savez_compressed(tmp, depth=(d * 1000.0).astype(np.float32))
+    tmp.replace(path)
+
+
+def _export_predictions(con, out_dir: Path, split: str, report: ExportReport) -> ExportReport:
+    path = out_dir / f"{split}_predictions.json"
+    tmp = out_dir / f".{split}_predictions.partial"
+    with open(tmp, "w") as fh:
+        fh.write("[\n")
+        w = _JsonArrayWriter(fh)
+        for batch in _batches(con, ANNOTATIONS_SQL):
+            for rec in annotation_records(batch):
+                if rec["center_cam"] == UNKNOWN3:
+                    continue
+                w.write({"image_id": rec["image_id"], "category_id": rec["category_id"],
+                         "category_name": rec["category_name"], "score": 1.0, "score_2d": 1.0,
+                         "bbox2D_xyxy": rec["bbox2D_tight"], "center_cam": rec["center_cam"],
+                         "dimensions": rec["dimensions"], "R_cam": rec["R_cam"]})
+                report.annotations += 1
+        fh.write("\n]\n")
+    tmp.replace(path)
+    report.files.append(str(path))
+    return report
+
+
+def _export_parquet(ws, con, folder: Path, categories, report: ExportReport, depth: bool) -> ExportReport:
+    """Same content as the JSON, as Parquet files loadable with datasets.load_dataset("parquet", ...)."""
+    import pyarrow.parquet as pq
+
+    folder.mkdir(parents=True, exist_ok=True)
+    images = []
+    for batch in _batches(con, IMAGES_SQL):
+        for r in batch.to_pylist():
+            images.append({"id": r["int_id"], "dataset_id": r["source"], "file_path": r["file_path"],
+                           "width": r["width"], "height": r["height"], "K": original_K(r).tolist(),
+                           "src_90_rotate": 0, "src_flagged": False, "datagen_id": r["image_id"]})
+            if depth and r["depth_artifact"]:
+                _write_depth(ws, r, folder / "depth")
+                report.depth_maps += 1
+    pq.write_table(pa.Table.from_pylist(images), folder / "images.parquet")
+    pq.write_table(pa.Table.from_pylist(categories), folder / "categories.parquet")
+    writer = None
+    for batch in _batches(con, ANNOTATIONS_SQL):
+        recs = list(annotation_records(batch))
+        if not recs:
+            continue
+        t = pa.Table.from_pylist(recs)
+        if writer is None:
+            writer = pq.ParquetWriter(folder / "annotations.parquet", t.schema)
+        writer.write_table(t.cast(writer.schema))
+        report.annotations += len(recs)
+        report.valid += sum(r["valid3D"] for r in recs)
+    if writer is not None:
+        writer.close()
+    report.images = len(images)
+    report.ignored = report.annotations - report.valid
+    report.files += [str(folder / f) for f in ("images.parquet", "categories.parquet", "annotations.parquet")]
+    return report

@@ -1,0 +1,26 @@
+"""Ingest of 2D (COCO-format) and 3D (Omni3D-format) annotation files into a workspace.
+
+    from datagen.ingest import ingest_coco, ingest_omni3d, IngestReport, IngestFormatError
+
+Each call is one transaction: rows are staged while the file streams in, then committed together
+(see ``transaction``). Importing this package registers the ``categories`` and ``objects`` views.
+"""
+
+from datagen.ingest import views  # noqa: F401  (registers the derived views)
+from datagen.ingest.categories import normalize_name
+from datagen.ingest.coco import COCO_SOURCES, ingest_coco
+from datagen.ingest.masks import decode_mask, segmentation_to_rle
+from datagen.ingest.omni3d import OMNI3D_SOURCES, ingest_omni3d
+from datagen.ingest.report import IngestFormatError, IngestReport
+
+__all__ = [
+    "COCO_SOURCES",
+    "OMNI3D_SOURCES",
+    "IngestFormatError",
+    "IngestReport",
+    "decode_mask",
+    "ingest_coco",
+    "ingest_omni3d",
+    "normalize_name",
+    "segmentation_to_rle",
+]

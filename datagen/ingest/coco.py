@@ -1,0 +1,213 @@
+"""Ingest of COCO-format annotation files as COCO, LVIS, Objects365 and V3Det publish them.
+
+The file is streamed in three passes (categories, images, annotations; COCO puts categories last,
+and the annotations need both). Memory is bounded by one flush of rows, whatever the file size.
+"""
+
+from __future__ import annotations
+
+import os
+import posixpath
+from pathlib import Path
+from urllib.parse import urlparse
+
+from datagen.config import Config
+from datagen.ingest.categories import Vocabulary, category_rows
+from datagen.ingest.images import VERIFY_MODES, ImageRecord, check_image_file
+from datagen.ingest.jsonstream import JsonStream
+from datagen.ingest.masks import MaskError, segmentation_to_rle
+from datagen.ingest.pipeline import (
+    AnnotationBuffer,
+    ImageIndex,
+    iter_dicts,
+    map_category_ids,
+    read_categories,
+    stage_images,
+)
+from datagen.ingest.report import IngestFormatError, IngestReport, RssMonitor
+from datagen.ingest.transaction import CommitResult, Transaction
+from datagen.store import Workspace
+
+COCO_SOURCES = ("coco", "lvis", "objects365", "v3det", "synth")
+
+
+def _check_args(ws: Workspace, source: str, allowed: tuple[str, ...], config: Config | None) -> Config:
+    if source not in allowed:
+        raise ValueError(f"source {source!r} is not one of {', '.join(allowed)}")
+    config = config if config is not None else ws.config()
+    verify = config["ingest"].verify_images
+    if verify not in VERIFY_MODES:
+        raise ValueError(f"ingest.verify_images = {verify!r}; expected one of {', '.join(VERIFY_MODES)}")
+    return config
+
+
+def _is_int(v: object) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _coco_images(
+    stream: JsonStream, txn: Transaction, images_dir: Path, catmap: dict[str, str], counts: dict[str, int]
+):
+    """ImageRecords of the file's images; records without id, file name and size become errors."""
+    root = str(images_dir)
+    for i, rec in iter_dicts(stream, "images"):
+        counts["seen"] += 1
+        sid, w, h = rec.get("id"), rec.get("width"), rec.get("height")
+        file_name, alt = rec.get("file_name"), None
+        url = rec.get("coco_url")
+        if not file_name and isinstance(url, str) and url:
+            # LVIS v1 lists images by URL only: .../train2017/000000391895.jpg
+            parts = urlparse(url).path.rsplit("/", 2)
+            file_name = parts[-1]
+            if len(parts) >= 2:
+                alt = os.path.join(root, parts[-2], parts[-1])
+        if sid is None or not isinstance(file_name, str) or not file_name or not (_is_int(w) and _is_int(h)):
+            counts["malformed"] += 1
+            label = sid if sid is not None else f"[{i}]"
+            txn.error(
+                f"{txn.source}:{label}",
+                "malformed_image",
+                f"image {label}: needs id, file_name (or coco_url), integer width and height; "
+                f"got keys {sorted(rec)}",
+            )
+            continue
+        yield ImageRecord(
+            idx=i,
+            source_image_id=str(sid),
+            file_name=file_name,
+            file_path=os.path.join(root, posixpath.normpath(file_name)),
+            width=w,
+            height=h,
+            not_exhaustive_category_ids=map_category_ids(rec.get("not_exhaustive_category_ids"), catmap),
+            neg_category_ids=map_category_ids(rec.get("neg_category_ids"), catmap),
+            alt_path=alt,
+        )
+
+
+def _coco_annotations(
+    stream: JsonStream, txn: Transaction, index: ImageIndex, catmap: dict[str, str], no_masks: bool
+) -> None:
+    """Stream annotations into the buffer. Per-record work is only what needs the record itself
+    (lookups, the mask conversion); the box checks run per flush in numpy."""
+    buf = AnnotationBuffer(txn, "xywh")
+    rows, limit = buf.rows, buf.limit
+    append = rows.append
+    sizes, skipped = index.sizes, index.skipped
+    prefix = txn.source + ":"
+    error = txn.error
+    seen = malformed = 0
+    for i, rec in iter_dicts(stream, "annotations"):
+        seen += 1
+        aid, sid, bbox = rec.get("id"), rec.get("image_id"), rec.get("bbox")
+        if aid is None or sid is None:
+            malformed += 1
+            label = aid if aid is not None else f"[{i}]"
+            error(f"{prefix}{label}", "malformed_annotation", f"annotation {label}: needs id and image_id")
+            continue
+        aid, sid = str(aid), str(sid)
+        key = prefix + aid
+        wh = sizes.get(sid)
+        if wh is None:
+            if sid in skipped:
+                error(key, "image_skipped", f"annotation {aid} skipped because its image {sid} was skipped")
+            else:
+                error(
+                    key, "unknown_image", f"annotation {aid}: image id {sid} is not among the file's images"
+                )
+            continue
+        cat = catmap.get(str(rec.get("category_id")))
+        if cat is None:
+            error(
+                key,
+                "unknown_category",
+                f"annotation {aid} (image {sid}): unknown category id {rec.get('category_id')}",
+            )
+            continue
+        if type(bbox) is not list or len(bbox) != 4:
+            if bbox is None:
+                malformed += 1
+            error(key, "invalid_bbox", f"annotation {aid} (image {sid}): bbox {bbox!r} is not [x, y, w, h]")
+            continue
+        rle = None
+        if not no_masks:
+            seg = rec.get("segmentation")
+            if seg:
+                try:
+                    rle = segmentation_to_rle(seg, wh[1], wh[0])
+                except (MaskError, TypeError, ValueError) as e:
+                    error(key, "invalid_mask", f"annotation {aid} (image {sid}): invalid segmentation: {e}")
+                    continue
+        append((i, key, aid, sid, cat, bbox, rec.get("area"), bool(rec.get("iscrowd")), rle, wh, None))
+        if len(rows) >= limit:
+            buf.flush()
+    buf.flush()
+    if seen and malformed == seen:
+        raise IngestFormatError(
+            f"{stream.path}: none of the {seen} annotations has id, image_id and bbox; "
+            f"not a {stream.expected} file"
+        )
+
+
+def make_report(txn: Transaction, result: CommitResult, mon: RssMonitor) -> IngestReport:
+    return IngestReport(
+        batch=txn.batch if result.committed else None,
+        source=txn.source,
+        file=txn.file,
+        images_added=result.images_added,
+        image_sources_added=result.image_sources_added,
+        annotations_added=result.annotations_added,
+        annotations_linked=result.annotations_linked,
+        categories_added=result.categories_added,
+        rows_skipped=result.rows_skipped,
+        errors=result.errors,
+    )
+
+
+def check_images_seen(stream: JsonStream, counts: dict[str, int], needs: str) -> None:
+    if counts["seen"] == 0:
+        raise IngestFormatError(
+            f"{stream.path}: no 'images' array (or it is empty); not a {stream.expected} file"
+        )
+    if counts["malformed"] == counts["seen"]:
+        raise IngestFormatError(
+            f"{stream.path}: none of the {counts['seen']} images has {needs}; not a {stream.expected} file"
+        )
+
+
+def ingest_coco(
+    ws: Workspace,
+    ann_path: Path,
+    images_dir: Path,
+    source: str,
+    split: str = "train",
+    no_masks: bool = False,
+    config: Config | None = None,
+) -> IngestReport:
+    """Ingest one COCO-format annotation file (COCO, LVIS, Objects365, V3Det, synth) as one transaction.
+
+    Images are matched to the workspace by file identity, categories to the shared vocabulary, and
+    annotations linked to the same object of earlier sources. Bad rows become ``errors`` rows and are
+    skipped; a file that is not valid COCO-format JSON raises IngestFormatError and writes nothing.
+    ``no_masks`` drops segmentations.
+    """
+    config = _check_args(ws, source, COCO_SOURCES, config)
+    ann_path, images_dir = Path(ann_path).resolve(), Path(images_dir).resolve()
+    icfg = config["ingest"]
+    with RssMonitor() as mon:
+        stream = JsonStream(ann_path, "COCO-format")
+        with Transaction(ws, config, "coco", source, ann_path, split) as txn:
+            vocab = Vocabulary.load(ws)
+            catmap, new_cats = read_categories(stream, txn, vocab)
+            counts = {"seen": 0, "malformed": 0}
+            index = stage_images(
+                txn,
+                _coco_images(stream, txn, images_dir, catmap, counts),
+                lambda r: check_image_file(r, icfg.verify_images),
+                int(icfg.io_threads),
+            )
+            check_images_seen(stream, counts, "id, file_name (or coco_url), width and height")
+            _coco_annotations(stream, txn, index, catmap, no_masks)
+            result = txn.commit(category_rows(source, txn.batch, new_cats))
+            report = make_report(txn, result, mon)
+    report.seconds, report.peak_rss_mb = mon.seconds, mon.peak_mb
+    return report

@@ -1,0 +1,103 @@
+"""Sensor depth maps shipped with a dataset: finding them, reading them into metres, checking them.
+
+Formats: uint16 ``.png`` × a scale (0.001 by default: millimetres), ``.npz`` with key ``depth`` in
+millimetres (WildDet3D's layout), ``.npy`` in metres. A value of 0 or a non-finite value means "no
+measurement"; sparse maps (LiDAR) are valid as long as some pixel is measured.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+DEPTH_SUFFIXES = (".png", ".npz", ".npy")
+NPZ_SCALE = 0.001
+
+
+class DepthError(ValueError):
+    """A depth map that cannot be this image's depth. ``kind`` names the problem."""
+
+    def __init__(self, kind: str, message: str):
+        super().__init__(message)
+        self.kind = kind
+
+
+def find_depth(depth_dir: Path, file_path: str) -> Path | None:
+    """The depth file of an image: same relative path with a depth suffix, else same stem at the
+    top of ``depth_dir`` (datasets ship both layouts; the relative form avoids stem clashes)."""
+    rel = Path(file_path)
+    for base in (depth_dir / rel.parent, depth_dir):
+        for suffix in DEPTH_SUFFIXES:
+            p = base / (rel.stem + suffix)
+            if p.is_file():
+                return p
+    return None
+
+
+def depth_scale_of(path: Path, png_scale: float) -> float:
+    """Factor that turns the file's stored values into metres."""
+    suffix = path.suffix.lower()
+    if suffix == ".png":
+        return png_scale
+    if suffix == ".npz":
+        return NPZ_SCALE
+    return 1.0
+
+
+def read_depth_raw(path: Path) -> np.ndarray:
+    """The stored values (unscaled) as a 2D array."""
+    suffix = path.suffix.lower()
+    if suffix == ".png":
+        a = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        if a is None:
+            raise DepthError("undecodable_depth", f"cannot decode depth PNG {path}")
+        if a.dtype != np.uint16 and a.dtype != np.uint8:
+            raise DepthError("undecodable_depth", f"depth PNG {path} has dtype {a.dtype}, expected uint16")
+        if a.ndim != 2:
+            raise DepthError("undecodable_depth", f"depth PNG {path} has {a.shape[2]} channels, expected 1")
+        return a
+    try:
+        if suffix == ".npz":
+            with np.load(path) as z:
+                if "depth" not in z.files:
+                    raise DepthError("undecodable_depth", f"{path} has no array 'depth' (keys: {z.files})")
+                a = z["depth"]
+        else:
+            a = np.load(path, allow_pickle=False)
+    except DepthError:
+        raise
+    except Exception as e:
+        raise DepthError("undecodable_depth", f"cannot read depth file {path}: {e}") from None
+    a = np.squeeze(a)
+    if a.ndim != 2 or not np.issubdtype(a.dtype, np.number):
+        raise DepthError("undecodable_depth", f"depth file {path} holds a {a.dtype} array of shape {a.shape}")
+    return a
+
+
+def load_depth_m(path: Path, png_scale: float = 0.001) -> np.ndarray:
+    """float32 metres, NaN where there is no measurement."""
+    d = read_depth_raw(Path(path)).astype(np.float32) * np.float32(depth_scale_of(Path(path), png_scale))
+    d[~np.isfinite(d) | (d == 0)] = np.nan
+    return d
+
+
+def check_depth(path: Path, width: int, height: int, png_scale: float) -> float:
+    """Check a depth map against its image (size, sign, at least one measurement); returns its
+    depth_scale. Raises DepthError."""
+    a = read_depth_raw(path)
+    if a.shape != (height, width):
+        shape = "x".join(str(s) for s in a.shape[::-1])
+        raise DepthError(
+            "depth_size_mismatch", f"depth map {path.name} is {shape} but the image is {width}x{height}"
+        )
+    finite = np.isfinite(a)
+    negative = int((a[finite] < 0).sum()) if a.dtype.kind == "f" or a.dtype.kind == "i" else 0
+    if negative:
+        raise DepthError("negative_depth", f"depth map {path.name} has {negative} negative values")
+    if not (finite & (a != 0)).any():
+        raise DepthError(
+            "no_valid_depth", f"depth map {path.name} has no valid measurement (all 0 or non-finite)"
+        )
+    return depth_scale_of(path, png_scale)

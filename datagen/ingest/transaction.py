@@ -1,0 +1,593 @@
+"""The ingest transaction: rows are staged as Parquet under ``ws/tmp/ingest-<batch>/`` while the
+annotation file is read, and committed at the end in one vectorised DuckDB pass.
+
+Commit protocol:
+1. resolve staged images against the workspace by file identity (reuse the image_id of an existing
+   file), assign new shards, drop duplicate files, link annotations to the same object of earlier
+   sources (IoU in SQL), dedupe against what is already there;
+2. write each table's final part(s) into the staging folder, sorted by shard (DuckDB sorts);
+3. rename them into ``tables/<table>/ingest-<batch>-<n>.parquet`` (errors: ``ingest-<batch>.parquet``);
+4. write the IngestBatchRow last: it is the commit marker.
+A crash before step 4 leaves parts of a batch with no IngestBatchRow; the next ingest removes them
+(``recover``) before it starts. Ingests of one workspace are serialised by a file lock.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import fcntl
+import os
+import re
+import shutil
+import uuid
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+
+import duckdb
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from datagen.config import Config
+from datagen.store import TABLES, Workspace
+from schemas import (
+    AnnotationRow,
+    CategorySourceRow,
+    ErrorRow,
+    GTBox3D,
+    ImageRow,
+    ImageSourceRow,
+    IngestBatchRow,
+    arrow_schema,
+)
+
+STAGE = "ingest"
+PART_RE = re.compile(r"^ingest-(\d{8}T\d{6}Z_[0-9a-f]{8})(?:-\d+)?\.parquet$")
+ANNOTATION_ROW_GROUP = 16_384
+LINK_ROUNDS = 8
+
+_F64 = pa.float64()
+_VEC4 = arrow_schema(AnnotationRow).field("bbox_xyxy").type
+_MAT3 = arrow_schema(ImageSourceRow).field("K_px").type
+_VEC3 = arrow_schema(ImageSourceRow).field("gravity_cam").type
+GT_BOX_TYPE = pa.struct(list(arrow_schema(GTBox3D)))
+
+STAGED_IMAGES = pa.schema(
+    [
+        ("idx", pa.int64()),
+        ("source_image_id", pa.string()),
+        ("file_name", pa.string()),
+        ("file_path", pa.string()),
+        ("width", pa.int64()),
+        ("height", pa.int64()),
+        ("file_key", pa.string()),
+        ("exif_focal_px", _F64),
+        ("K_px", _MAT3),
+        ("gravity_cam", _VEC3),
+        ("depth_path", pa.string()),
+        ("depth_scale", _F64),
+        ("scene", pa.string()),
+        ("not_exhaustive_category_ids", pa.list_(pa.string())),
+        ("neg_category_ids", pa.list_(pa.string())),
+    ]
+)
+STAGED_ANNOTATIONS = pa.schema(
+    [
+        ("idx", pa.int64()),
+        ("annotation_id", pa.string()),
+        ("source_annotation_id", pa.string()),
+        ("source_image_id", pa.string()),
+        ("category_id", pa.string()),
+        ("bbox_xyxy", _VEC4),
+        ("area", _F64),
+        ("iscrowd", pa.bool_()),
+        ("mask_rle", pa.string()),
+        ("gt_box3d", GT_BOX_TYPE),
+    ]
+)
+STAGED_ERRORS = pa.schema([("key", pa.string()), ("kind", pa.string()), ("message", pa.string())])
+
+
+def new_batch_id() -> str:
+    """Sortable by time and unique: ``20250101T120000Z_1a2b3c4d`` (no '-', so part names parse)."""
+    now = dt.datetime.now(dt.UTC).strftime("%Y%m%dT%H%M%SZ")
+    return f"{now}_{uuid.uuid4().hex[:8]}"
+
+
+def sql_str(s: object) -> str:
+    return "'" + str(s).replace("'", "''") + "'"
+
+
+def _ident(name: str) -> str:
+    return '"' + name.replace('"', '""') + '"'
+
+
+def duck_type(t: pa.DataType) -> str:
+    """DuckDB type name of an Arrow type (the subset our row models use)."""
+    if pa.types.is_string(t) or pa.types.is_large_string(t):
+        return "VARCHAR"
+    if pa.types.is_int64(t):
+        return "BIGINT"
+    if pa.types.is_int32(t):
+        return "INTEGER"
+    if pa.types.is_float64(t):
+        return "DOUBLE"
+    if pa.types.is_boolean(t):
+        return "BOOLEAN"
+    if pa.types.is_fixed_size_list(t):
+        return f"{duck_type(t.value_type)}[{t.list_size}]"
+    if pa.types.is_list(t):
+        return f"{duck_type(t.value_type)}[]"
+    if pa.types.is_struct(t):
+        inner = ", ".join(f"{_ident(f.name)} {duck_type(f.type)}" for f in t)
+        return f"STRUCT({inner})"
+    if pa.types.is_timestamp(t):
+        return "TIMESTAMPTZ"
+    raise TypeError(f"no DuckDB type for {t}")
+
+
+def copy_to_parquet(
+    con: duckdb.DuckDBPyConnection,
+    model: type,
+    select_sql: str,
+    dest: Path,
+    order_by: str | None = None,
+    row_group_size: int = 100_000,
+) -> int:
+    """Write a query's rows as one Parquet part with ``model``'s columns, types and schema metadata;
+    returns the row count.
+
+    DuckDB sorts out of core (within the connection's memory_limit) and hands the result over in
+    record batches, one row group each, so a batch of tens of millions of annotations never sits in
+    Python memory. The file itself is written by pyarrow rather than DuckDB's COPY: pyarrow cannot
+    read DuckDB-written parts whose nested struct-of-lists column is null (``gt_box3d``), and this
+    way every part carries the exact Arrow schema (fixed-size lists) that ``write_part`` gives.
+    """
+    schema = arrow_schema(model)
+    cols = ", ".join(f"CAST({_ident(f.name)} AS {duck_type(f.type)}) AS {_ident(f.name)}" for f in schema)
+    order = f" ORDER BY {order_by}" if order_by else ""
+    # con.sql streams; an execute() result would be materialised before the first batch.
+    reader = con.sql(f"SELECT {cols} FROM ({select_sql}) AS q{order}").to_arrow_reader(row_group_size)
+    n = 0
+    with pq.ParquetWriter(dest, schema, compression="zstd") as writer:
+        for batch in reader:
+            if batch.num_rows:
+                writer.write_table(pa.Table.from_batches([batch]).cast(schema), row_group_size=row_group_size)
+                n += batch.num_rows
+    return n
+
+
+def recover(ws: Workspace) -> int:
+    """Remove parts of ingest batches that never committed (no IngestBatchRow) and stale staging
+    folders. Returns the number of parts removed. Call with the ingest lock held."""
+    committed = set(ws.read("ingest_batches").column("ingest_batch").to_pylist())
+    removed = 0
+    for table in TABLES:
+        d = ws.table_dir(table)
+        if not d.exists():
+            continue
+        for p in d.glob("ingest-*.parquet"):
+            m = PART_RE.match(p.name)
+            if m and m.group(1) not in committed:
+                p.unlink()
+                removed += 1
+    for d in ws.tmp_dir.glob("ingest-*"):
+        if d.is_dir():
+            shutil.rmtree(d, ignore_errors=True)
+    return removed
+
+
+@dataclass
+class CommitResult:
+    committed: bool
+    images_added: int
+    image_sources_added: int
+    annotations_added: int
+    annotations_linked: int
+    categories_added: int
+    rows_skipped: int
+    errors: list[ErrorRow]
+
+
+class Transaction:
+    """Staging area and commit of one ingest. Use as a context manager; the staging folder is
+    removed on exit whether or not the commit happened."""
+
+    def __init__(self, ws: Workspace, config: Config, kind: str, source: str, file: Path, split: str):
+        self.ws = ws
+        self.config = config
+        self.kind = kind
+        self.source = source
+        self.split = split
+        self.file = str(file)
+        self.batch = new_batch_id()
+        self.dir = ws.tmp_dir / f"ingest-{self.batch}"
+        self._parts: dict[str, int] = {}
+        self._lock_fd: int | None = None
+        self._errors: list[tuple[str, str, str]] = []
+        self.flush_rows = int(config["ingest"].flush_rows)
+
+    def __enter__(self) -> Transaction:
+        self.ws.tmp_dir.mkdir(parents=True, exist_ok=True)
+        # The lock is held on the tmp folder itself, so a failed ingest leaves tmp/ empty.
+        self._lock_fd = os.open(self.ws.tmp_dir, os.O_RDONLY)
+        fcntl.flock(self._lock_fd, fcntl.LOCK_EX)
+        recover(self.ws)
+        self.dir.mkdir(parents=True)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        shutil.rmtree(self.dir, ignore_errors=True)
+        if self._lock_fd is not None:
+            fcntl.flock(self._lock_fd, fcntl.LOCK_UN)
+            os.close(self._lock_fd)
+            self._lock_fd = None
+
+    # -- staging --------------------------------------------------------------------------------
+    def stage(self, name: str, table: pa.Table) -> None:
+        """Write one staging part of ``name`` (images | annotations | errors)."""
+        if table.num_rows == 0:
+            return
+        n = self._parts.get(name, 0)
+        self._parts[name] = n + 1
+        d = self.dir / name
+        d.mkdir(exist_ok=True)
+        pq.write_table(table, d / f"{n:06d}.parquet", compression="lz4")
+
+    def error(self, key: str, kind: str, message: str) -> None:
+        """Record a skipped row; ``message`` is prefixed with the annotation file's path."""
+        self._errors.append((key, kind, f"{self.file}: {message}"))
+        if len(self._errors) >= self.flush_rows:
+            self.flush_errors()
+
+    def errors_many(self, keys: Iterable[str], kind: str, messages: Iterable[str]) -> None:
+        for k, m in zip(keys, messages, strict=True):
+            self.error(k, kind, m)
+
+    def flush_errors(self) -> None:
+        if self._errors:
+            key, kind, msg = zip(*self._errors, strict=True)
+            self.stage("errors", pa.table([list(key), list(kind), list(msg)], schema=STAGED_ERRORS))
+            self._errors = []
+
+    def _staged(self, con: duckdb.DuckDBPyConnection, name: str, schema: pa.Schema) -> None:
+        d = self.dir / name
+        if d.exists() and any(d.glob("*.parquet")):
+            con.execute(
+                f"CREATE TEMP VIEW s_{name} AS SELECT * FROM read_parquet({sql_str(d / '*.parquet')})"
+            )
+        else:
+            con.register(f"s_{name}_empty", schema.empty_table())
+            con.execute(f"CREATE TEMP VIEW s_{name} AS SELECT * FROM s_{name}_empty")
+
+    # -- commit ---------------------------------------------------------------------------------
+    def commit(self, categories: pa.Table) -> CommitResult:
+        """Resolve, dedupe, link and write everything staged; see the module docstring."""
+        self.flush_errors()
+        icfg = self.config["ingest"]
+        shard_size = int(self.config.workspace.shard_size)
+        con = self.ws.connect()
+        try:
+            tmp = self.dir / "duckdb"
+            tmp.mkdir(exist_ok=True)
+            con.execute(f"SET memory_limit = {sql_str(icfg.memory_limit)}")
+            con.execute(f"SET temp_directory = {sql_str(tmp)}")
+            # Every write that needs an order says ORDER BY; the rest may stream out of order.
+            con.execute("SET preserve_insertion_order = false")
+            # Partitioned writes buffer rows per partition; flush early so the split stays small.
+            con.execute("SET partitioned_write_flush_threshold = 65536")
+            for name, schema in (
+                ("images", STAGED_IMAGES),
+                ("annotations", STAGED_ANNOTATIONS),
+                ("errors", STAGED_ERRORS),
+            ):
+                self._staged(con, name, schema)
+            return self._commit(
+                con, categories, shard_size, float(icfg.link_iou), int(icfg.annotations_per_part)
+            )
+        finally:
+            con.close()
+
+    def _commit(
+        self,
+        con: duckdb.DuckDBPyConnection,
+        categories: pa.Table,
+        shard_size: int,
+        link_iou: float,
+        per_part: int,
+    ) -> CommitResult:
+        src, f = sql_str(self.source), sql_str(self.file)
+        prefix = sql_str(self.source + ":")
+        q = con.execute
+
+        # Only narrow key tables are materialised; the wide staged rows are read from the staging
+        # Parquet when the final parts are written, so memory does not grow with the row count.
+        # Images: one per file identity. A second record of the same file in this file is skipped.
+        q(
+            "CREATE TEMP TABLE img_ranked AS SELECT idx, source_image_id, file_key, file_name, "
+            "row_number() OVER w AS dup_rank, first_value(source_image_id) OVER w AS first_sid "
+            "FROM s_images WINDOW w AS (PARTITION BY file_key ORDER BY idx)"
+        )
+        (max_shard,) = q("SELECT coalesce(max(shard), -1) FROM images").fetchone()
+        q(
+            f"""CREATE TEMP TABLE imap AS
+            WITH j AS (
+                SELECT u.*, e.image_id AS existing_id, e.shard AS existing_shard
+                FROM img_ranked u LEFT JOIN (SELECT file_key, image_id, shard FROM images) e USING (file_key)
+                WHERE u.dup_rank = 1),
+            k AS (SELECT j.*, existing_id IS NULL AS is_new,
+                         coalesce(existing_id, {prefix} || source_image_id) AS image_id FROM j),
+            c AS (SELECT k.*, is_new AND image_id IN (SELECT image_id FROM images) AS conflict FROM k)
+            SELECT c.* EXCLUDE (dup_rank, first_sid, existing_id, existing_shard),
+                CAST(CASE WHEN is_new THEN {int(max_shard) + 1}
+                    + (row_number() OVER (PARTITION BY is_new AND NOT conflict ORDER BY idx) - 1)
+                      // {shard_size}
+                    ELSE existing_shard END AS BIGINT) AS shard
+            FROM c"""
+        )
+        q(
+            f"""CREATE TEMP TABLE sql_errors AS
+            SELECT {prefix} || source_image_id AS key, 'duplicate_image_file' AS kind,
+                   {f} || ': image ' || source_image_id || ' (' || file_name || ') is the same file as image '
+                   || first_sid || '; skipped' AS message
+            FROM img_ranked WHERE dup_rank > 1
+            UNION ALL
+            SELECT image_id, 'image_id_conflict',
+                   {f} || ': image ' || source_image_id || ' (' || file_name || '): image id ' || image_id
+                   || ' already names a different file in the workspace; skipped'
+            FROM imap WHERE conflict"""
+        )
+        q("DELETE FROM imap WHERE conflict")
+
+        # Annotations: first occurrence of each id, on a kept image, not already in the workspace.
+        q(
+            """CREATE TEMP TABLE dup_ann AS
+            SELECT idx, annotation_id, source_annotation_id FROM s_annotations
+            WHERE hash(annotation_id) IN (
+                -- grouping 8-byte hashes, not the id strings: a quarter of the memory; the window
+                -- below then compares the real ids, so a hash collision costs nothing but time
+                SELECT hash(annotation_id) FROM s_annotations GROUP BY 1 HAVING count(*) > 1)
+            QUALIFY row_number() OVER (PARTITION BY annotation_id ORDER BY idx) > 1"""
+        )
+        q(
+            f"""INSERT INTO sql_errors
+            SELECT annotation_id, 'duplicate_annotation_id',
+                   {f} || ': annotation ' || source_annotation_id
+                   || ' appears more than once; later copies skipped'
+            FROM dup_ann
+            UNION ALL
+            SELECT annotation_id, 'image_skipped',
+                   {f} || ': annotation ' || source_annotation_id || ' skipped because its image '
+                   || source_image_id || ' was skipped'
+            FROM s_annotations a
+            WHERE NOT EXISTS (SELECT 1 FROM imap m WHERE m.source_image_id = a.source_image_id)
+              AND NOT EXISTS (SELECT 1 FROM dup_ann d WHERE d.idx = a.idx)"""
+        )
+        # Annotation ids carry their source, so only this source's existing rows can collide. The
+        # same id on the same image is a re-ingest (skipped quietly); on another image it is a clash
+        # of two files' ids, which must not silently drop an object.
+        q(
+            f"""CREATE TEMP TABLE old_ann AS
+            SELECT a.idx, a.annotation_id, a.source_annotation_id, m.image_id, e.image_id AS existing_image
+            FROM s_annotations a JOIN imap m USING (source_image_id) JOIN annotations e USING (annotation_id)
+            WHERE e.source = {src}"""
+        )
+        q(
+            f"""INSERT INTO sql_errors
+            SELECT annotation_id, 'annotation_id_conflict',
+                   {f} || ': annotation ' || source_annotation_id || ' (image ' || image_id
+                   || '): the workspace already has annotation ' || annotation_id || ' on image '
+                   || existing_image || '; skipped'
+            FROM old_ann WHERE image_id <> existing_image"""
+        )
+        q(
+            """CREATE TEMP VIEW new_ann AS
+            SELECT a.*, m.image_id, m.shard
+            FROM s_annotations a JOIN imap m USING (source_image_id)
+            WHERE NOT EXISTS (SELECT 1 FROM dup_ann d WHERE d.idx = a.idx)
+              AND NOT EXISTS (SELECT 1 FROM old_ann o WHERE o.idx = a.idx)"""
+        )
+        linked = self._link(con, link_iou)
+
+        # Errors: every skipped row is reported; the table gets each (key, kind) once, and not again
+        # when the same file is ingested twice.
+        q(
+            """CREATE TEMP TABLE all_errors AS
+            SELECT key, kind, message FROM s_errors UNION ALL SELECT key, kind, message FROM sql_errors"""
+        )
+        q(
+            f"""CREATE TEMP TABLE new_errors AS
+            SELECT '{STAGE}' AS stage, key, kind, message, {f} AS file, CAST(NULL AS BIGINT) AS shard
+            FROM all_errors a
+            WHERE NOT EXISTS (SELECT 1 FROM errors e
+                              WHERE e.stage = '{STAGE}' AND e.key = a.key AND e.kind = a.kind)
+            QUALIFY row_number() OVER (PARTITION BY key, kind ORDER BY message) = 1"""
+        )
+        q(
+            f"""CREATE TEMP VIEW new_sources AS
+            SELECT s.*, m.image_id, m.shard FROM s_images s JOIN imap m USING (source_image_id)
+            WHERE NOT EXISTS (SELECT 1 FROM image_sources x
+                              WHERE x.image_id = m.image_id AND x.source = {src})"""
+        )
+        counts = {
+            name: q(f"SELECT count(*) FROM {sql}").fetchone()[0]
+            for name, sql in (
+                ("images", "imap WHERE is_new"),
+                ("image_sources", "new_sources"),
+                ("annotations", "new_ann"),
+                ("errors", "new_errors"),
+                ("all_errors", "all_errors"),
+            )
+        }
+        report_errors = self._report_errors(con)
+        result = CommitResult(
+            committed=False,
+            images_added=counts["images"],
+            image_sources_added=counts["image_sources"],
+            annotations_added=counts["annotations"],
+            annotations_linked=linked,
+            categories_added=categories.num_rows,
+            rows_skipped=counts["all_errors"],
+            errors=report_errors,
+        )
+        if (
+            not any(counts[k] for k in ("images", "image_sources", "annotations", "errors"))
+            and not categories.num_rows
+        ):
+            return result
+
+        final = self.dir / "final"
+        final.mkdir()
+        b = sql_str(self.batch)
+        parts: list[tuple[str, Path, str]] = []
+
+        def part(table: str, n: int | None) -> tuple[Path, str]:
+            name = f"ingest-{self.batch}.parquet" if n is None else f"ingest-{self.batch}-{n}.parquet"
+            return final / f"{table}-{name}", name
+
+        if counts["images"]:
+            dest, name = part("images", 0)
+            copy_to_parquet(
+                con,
+                ImageRow,
+                f"SELECT s.*, m.image_id, m.shard, {b} AS ingest_batch "
+                "FROM s_images s JOIN imap m USING (source_image_id) WHERE m.is_new",
+                dest,
+                "shard, idx",
+            )
+            parts.append(("images", dest, name))
+        if counts["image_sources"]:
+            dest, name = part("image_sources", 0)
+            copy_to_parquet(
+                con,
+                ImageSourceRow,
+                f"SELECT *, {src} AS source, {sql_str(self.split)} AS split, {b} AS ingest_batch "
+                "FROM new_sources",
+                dest,
+                "shard, idx",
+            )
+            parts.append(("image_sources", dest, name))
+        if categories.num_rows:
+            dest, name = part("category_sources", 0)
+            con.register("new_categories", categories)
+            copy_to_parquet(
+                con,
+                CategorySourceRow,
+                "SELECT * FROM new_categories",
+                dest,
+                "category_id, source_category_id",
+            )
+            parts.append(("category_sources", dest, name))
+        if counts["annotations"]:
+            for n, select in enumerate(self._annotation_parts(con, per_part)):
+                dest, name = part("annotations", n)
+                copy_to_parquet(
+                    con,
+                    AnnotationRow,
+                    f"SELECT *, {src} AS source, {b} AS ingest_batch FROM ({select})",
+                    dest,
+                    "shard, image_id, idx",
+                    ANNOTATION_ROW_GROUP,
+                )
+                parts.append(("annotations", dest, name))
+        if counts["errors"]:
+            dest, name = part("errors", None)
+            copy_to_parquet(con, ErrorRow, "SELECT * FROM new_errors", dest, "kind, key")
+            parts.append(("errors", dest, name))
+
+        for table, dest, name in parts:
+            os.replace(dest, self.ws.ensure_table(table) / name)
+        marker = IngestBatchRow(
+            ingest_batch=self.batch,
+            kind=self.kind,
+            source=self.source,
+            file=self.file,
+            images_added=counts["images"],
+            annotations_added=counts["annotations"],
+            rows_skipped=counts["all_errors"],
+        )
+        self.ws.write_part(
+            "ingest_batches",
+            f"ingest-{self.batch}.parquet",
+            pa.Table.from_pylist([marker.model_dump(mode="json")], schema=arrow_schema(IngestBatchRow)),
+        )
+        self.ws.refresh_catalog()
+        result.committed = True
+        return result
+
+    def _link(self, con: duckdb.DuckDBPyConnection, link_iou: float) -> int:
+        """Fill table ``links`` (nid → eid): the earlier source's annotation of the same object.
+
+        Candidates: same image and category, other source, neither crowd, the existing one canonical
+        (not itself linked), IoU >= link_iou. Matching is one-to-one: rounds of mutual best matches
+        (best IoU both ways, ties by id), so two new boxes never collapse onto one existing object.
+        """
+        q = con.execute
+        q(
+            f"""CREATE TEMP TABLE link_cand AS
+            WITH c AS (
+                SELECT n.annotation_id AS nid, e.annotation_id AS eid,
+                    greatest(0.0, least(n.bbox_xyxy[3], e.bbox_xyxy[3])
+                                  - greatest(n.bbox_xyxy[1], e.bbox_xyxy[1]))
+                  * greatest(0.0, least(n.bbox_xyxy[4], e.bbox_xyxy[4])
+                                  - greatest(n.bbox_xyxy[2], e.bbox_xyxy[2])) AS inter,
+                    (n.bbox_xyxy[3] - n.bbox_xyxy[1]) * (n.bbox_xyxy[4] - n.bbox_xyxy[2]) AS area_n,
+                    (e.bbox_xyxy[3] - e.bbox_xyxy[1]) * (e.bbox_xyxy[4] - e.bbox_xyxy[2]) AS area_e
+                FROM (SELECT annotation_id, image_id, category_id, bbox_xyxy, iscrowd FROM new_ann) n
+                JOIN annotations e ON n.image_id = e.image_id AND n.category_id = e.category_id
+                WHERE NOT n.iscrowd AND NOT e.iscrowd AND e.link_to IS NULL
+                  AND e.source <> {sql_str(self.source)})
+            SELECT nid, eid, inter / (area_n + area_e - inter) AS iou FROM c
+            WHERE inter > 0 AND inter / (area_n + area_e - inter) >= {float(link_iou)!r}"""
+        )
+        q("CREATE TEMP TABLE links (nid VARCHAR, eid VARCHAR, iou DOUBLE)")
+        for _ in range(LINK_ROUNDS):
+            q(
+                """INSERT INTO links
+                WITH open AS (
+                    SELECT * FROM link_cand c
+                    WHERE NOT EXISTS (SELECT 1 FROM links l WHERE l.nid = c.nid OR l.eid = c.eid)),
+                r AS (SELECT *, row_number() OVER (PARTITION BY nid ORDER BY iou DESC, eid) AS rn,
+                                row_number() OVER (PARTITION BY eid ORDER BY iou DESC, nid) AS re FROM open)
+                SELECT nid, eid, iou FROM r WHERE rn = 1 AND re = 1"""
+            )
+            remaining = q(
+                "SELECT count(*) FROM link_cand c WHERE NOT EXISTS "
+                "(SELECT 1 FROM links l WHERE l.nid = c.nid OR l.eid = c.eid)"
+            ).fetchone()[0]
+            if not remaining:
+                break
+        added = q("SELECT count(*) FROM links").fetchone()[0]
+        return int(added)
+
+    def _annotation_parts(self, con: duckdb.DuckDBPyConnection, per_part: int) -> list[str]:
+        """SELECTs of the committed annotation parts: shard ranges of about ``per_part`` rows each
+        (a shard is never split), with ``link_to`` filled in.
+
+        With several parts, the rows are first scattered into one staging file per part (a
+        partitioned write streams, it does not sort), so each part's sort holds only its own rows:
+        the commit's memory is bounded by the part size, not by the size of the batch.
+        """
+        rows = con.execute("SELECT shard, count(*) AS n FROM new_ann GROUP BY 1 ORDER BY 1").fetchnumpy()
+        shards, n = rows["shard"].astype(np.int64), rows["n"].astype(np.int64)
+        part_of = (np.cumsum(n) - n) // per_part
+        linked = "SELECT a.*, l.eid AS link_to FROM new_ann a LEFT JOIN links l ON l.nid = a.annotation_id"
+        if part_of[-1] == 0:
+            return [linked]
+        con.register("shard_part", pa.table({"shard": shards, "part": part_of}))
+        out = self.dir / "annotation_parts"
+        con.execute(
+            f"COPY (SELECT x.*, p.part FROM ({linked}) x JOIN shard_part p USING (shard)) "
+            f"TO {sql_str(out)} (FORMAT parquet, PARTITION_BY (part), ROW_GROUP_SIZE 16384)"
+        )
+        return [
+            f"SELECT * EXCLUDE (part) FROM read_parquet({sql_str(out / f'part={k}' / '*.parquet')})"
+            for k in range(int(part_of[-1]) + 1)
+        ]
+
+    def _report_errors(self, con: duckdb.DuckDBPyConnection) -> list[ErrorRow]:
+        from datagen.ingest.report import REPORT_ERROR_CAP
+
+        rows = con.execute(f"SELECT key, kind, message FROM all_errors LIMIT {REPORT_ERROR_CAP}").fetchall()
+        return [ErrorRow(stage=STAGE, key=k, kind=kind, message=m, file=self.file) for k, kind, m in rows]
