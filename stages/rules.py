@@ -4,8 +4,8 @@ Over every rotated candidate at once (numpy over the whole table):
 - ``edge_contact``: share of the unclipped projected footprint outside the image; fails when >= 3%
   (the object is cut by the image border);
 - ``occlusion``: the object's occlusion ratio; fails when > 15% (RANSAC-PCA candidates only);
-- ``projection_ratio``: projected-box width and height each divided by the 2D box's; fails when
-  either is outside [0.5, 1.5];
+- ``projection_ratio``: projected-box width and height (clipped to the image, like the 2D box)
+  each divided by the 2D box's; fails when either is outside [0.5, 1.5];
 - ``small_object``: the annotation's 2D box covers < 0.5% of the image (flagged; the paper filters
   these first and re-admits some later).
 Each filter writes one ``filter_results`` row per candidate with the measured value, the bound and
@@ -75,8 +75,9 @@ def evaluate_rules(t: pa.Table, cfg: RulesConfig) -> dict[str, np.ndarray]:
     box_w = scale_boxes_xyxy(box, ww / img_w, wh / img_h)
     proj = project_boxes(center, dims, R, K, np.stack([ww, wh], -1))
     edge = proj.outside_fraction
-    pw = proj.unclipped_xyxy[:, 2] - proj.unclipped_xyxy[:, 0]
-    ph = proj.unclipped_xyxy[:, 3] - proj.unclipped_xyxy[:, 1]
+    # The 2D box covers the visible (in-image) object, so it is compared with the clipped projection.
+    pw = proj.clipped_xyxy[:, 2] - proj.clipped_xyxy[:, 0]
+    ph = proj.clipped_xyxy[:, 3] - proj.clipped_xyxy[:, 1]
     bw = np.maximum(box_w[:, 2] - box_w[:, 0], 1e-6)
     bh = np.maximum(box_w[:, 3] - box_w[:, 1], 1e-6)
     rw, rh = pw / bw, ph / bh
