@@ -360,7 +360,7 @@ def eval_predictions_cmd(
 def export(
     split: Annotated[str, typer.Option("--split", help="train_human | train_synthetic | val | test | all")],
     out: Annotated[Path, typer.Option("--out", help="output folder")],
-    fmt: Annotated[str, typer.Option("--format", help="omni3d | parquet | predictions")] = "omni3d",
+    fmt: Annotated[str, typer.Option("--format", help="omni3d | parquet | predictions | gt")] = "omni3d",
     copy_images: Annotated[bool, typer.Option("--copy-images", help="copy images beside the export")] = False,
     no_depth: Annotated[bool, typer.Option("--no-depth", help="skip the depth maps")] = False,
     workspace: WorkspaceOpt = None,
@@ -385,6 +385,54 @@ def export(
         print_rows([{k: v for k, v in d.items() if k != "files"}], title="export")
         for f in rep.files:
             console.print(f"  wrote {f}")
+
+
+@app.command()
+def sample(
+    split: Annotated[list[str], typer.Option("--split", help="val and/or test (repeatable)")] = ["val", "test"],  # noqa: B006
+    workspace: WorkspaceOpt = None,
+    set_: SetOpt = None,
+) -> None:
+    """Three-phase balanced val/test sampling (set cover, balanced fill, patching); prints achieved vs target.
+
+    Example: datagen sample -w ws --split val --split test --set sample.val_images=500
+    """
+    from stages.sample import sample_splits
+
+    ws = _open(workspace)
+    try:
+        report = sample_splits(ws, ws.config(set_), splits=tuple(split))
+    except (ValueError, ConfigError) as e:
+        _fail(str(e))
+    ws.refresh_catalog()
+    console.print(report.format_report(), highlight=False, markup=False)
+
+
+@app.command()
+def stats(
+    workspace: WorkspaceOpt = None,
+    html_file: Annotated[Path | None, typer.Option("--html", help="also write an HTML report with plots")] = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """The dataset table per split and source, depth histogram, frequency groups, generator and filter figures.
+
+    Example: datagen stats -w ws --html report.html
+    """
+    from datagen.stats import compute_stats, write_html
+
+    ws = _open(workspace)
+    st = compute_stats(ws)
+    if as_json:
+        print(json.dumps({k: v for k, v in st.items() if k != "depths_m"}, default=str))
+    else:
+        print_rows(st["dataset"], title="dataset (split / source; 'None' rows are totals)")
+        print_rows(st["depth_histogram"], title="depth of selected boxes")
+        print_rows(st["frequency_groups"], title="category frequency groups (images per category)")
+        print_rows(st["generators"], title="generators")
+        print_rows(st["filters"], title="filters")
+    if html_file:
+        write_html(st, html_file)
+        console.print(f"wrote {html_file}")
 
 
 # -- synthetic data and demo ----------------------------------------------------------------------
@@ -412,7 +460,7 @@ def synth(
 @app.command()
 def demo(
     directory: Annotated[Path, typer.Argument(help="workspace folder to create")] = Path("demo-workspace"),
-    scenes: Annotated[int, typer.Option("--scenes")] = 6,
+    scenes: Annotated[int, typer.Option("--scenes")] = 8,
     seed: Annotated[int, typer.Option("--seed")] = 0,
     workers: WorkersOpt = None,
 ) -> None:

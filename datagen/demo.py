@@ -18,6 +18,9 @@ from datagen.engine import RunReport, pipeline_order, run_stages
 from datagen.store import Workspace
 
 VARIANTS = (("masks", "synth", False), ("box-only", "synth", True), ("sparse depth", "synth-sparse", False))
+# The synth source stands in for COCO/LVIS/Objects365 in the val/test sampling; small budgets for a small demo.
+DEMO_OVERRIDES = ["sample.source_shares={synth = 1.0}", "sample.val_images=2", "sample.test_images=2",
+                  "sample.min_per_category=1"]
 
 
 @dataclass
@@ -34,13 +37,14 @@ def build_workspace(root: Path, synth_dir: Path, no_masks: bool = False, overrid
     from datagen.ingest import ingest_coco, ingest_omni3d
 
     ws = Workspace.init(root, overrides)
+    overrides = None  # written into the workspace's datagen.toml by init
     ingest_coco(ws, synth_dir / "coco.json", synth_dir, source="synth", no_masks=no_masks)
     ingest_omni3d(ws, synth_dir / "omni3d.json", synth_dir, depth_dir=synth_dir / "depth", no_masks=no_masks)
     report = run_stages(ws, pipeline_order(), overrides, workers=workers, progress=progress)
     return ws, report
 
 
-def run_demo(directory: Path, scenes: int = 6, seed: int = 0, workers: int | None = None,
+def run_demo(directory: Path, scenes: int = 8, seed: int = 0, workers: int | None = None,
              console: Console | None = None) -> int:
     """Build (or resume) the demo workspaces in ``directory``; returns the exit code."""
     from datagen.evaluation.candidates import evaluate_candidates
@@ -58,10 +62,26 @@ def run_demo(directory: Path, scenes: int = 6, seed: int = 0, workers: int | Non
     for name, sub, no_masks in VARIANTS:
         console.rule(f"workspace: {name}")
         ws, report = build_workspace(directory / f"ws-{sub}{'-boxonly' if no_masks else ''}", directory / sub,
-                                     no_masks=no_masks, workers=workers, progress=True)
+                                     no_masks=no_masks, overrides=DEMO_OVERRIDES, workers=workers, progress=True)
         results.append(VariantResult(name, ws, report, evaluate_candidates(ws)))
     print_summary(results, console)
+    scores = score_selected_boxes(results[0].ws, directory / "export")
+    console.print("selected boxes of the masks workspace scored against the synthetic ground truth "
+                  f"(datagen eval predictions): AP3D {scores['AP3D']:.1f}  AP_dist {scores['AP_dist']:.1f}  "
+                  f"ODS {scores['ODS']:.1f}  (exports in {directory / 'export'})")
     return 0 if all(r.report.ok for r in results) else 1
+
+
+def score_selected_boxes(ws: Workspace, out: Path) -> dict:
+    """Export the selected boxes as predictions and the ingested GT in the same ids; evaluate."""
+    from datagen.export.omni3d import export_split
+    from training.evaluation import evaluate
+
+    for split in ("val", "test", "train_synthetic"):
+        export_split(ws, split, out)
+    export_split(ws, "all", out, fmt="gt", depth=False)
+    export_split(ws, "all", out, fmt="predictions")
+    return evaluate(out / "all_gt.json", out / "all_predictions.json")
 
 
 def print_summary(results: list[VariantResult], console: Console) -> None:

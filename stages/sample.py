@@ -225,9 +225,10 @@ def _load_pool(ws: Workspace, cfg: SampleConfig, seed: str, fixed: pa.Table) -> 
     con = ws.connect()
     try:
         con.register("fixed_splits", fixed)
+        # Objects, not annotations: a linked duplicate (an Omni3D GT row of a COCO box) is the same object.
         con.execute("""
 CREATE TEMP TABLE excluded AS
-SELECT DISTINCT i.file_key FROM annotations a JOIN images i USING (image_id) WHERE NOT list_contains($1, a.source)
+SELECT DISTINCT i.file_key FROM objects a JOIN images i USING (image_id) WHERE NOT list_contains($1, a.source)
 """, [sources])
         con.execute("""
 CREATE TEMP TABLE pool AS

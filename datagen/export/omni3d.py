@@ -114,6 +114,30 @@ ORDER BY a.annotation_id
 """
 
 
+# The ingested ground truth (Omni3D sources, synth) in the same layout and id space as the export, so
+# `datagen eval predictions` can score the pipeline's own boxes: `--format gt`.
+GT_ANNOTATIONS_SQL = """
+SELECT a.annotation_id, CAST(row_number() OVER (ORDER BY a.annotation_id) AS BIGINT) AS ann_int_id,
+       e.int_id AS image_int_id, i.width, i.height, c.int_id AS category_int_id, a.category_id,
+       a.bbox_xyxy, a.iscrowd, o.mask_rle, a.source,
+       CASE WHEN o.gt_box3d IS NULL OR NOT o.gt_box3d.valid3D THEN 1 ELSE 0 END AS ignore3D,
+       CASE WHEN o.gt_box3d IS NULL THEN ['no_ground_truth'] ELSE []::VARCHAR[] END AS reasons,
+       'gt' AS method, NULL AS quality, CASE WHEN o.gt_box3d IS NOT NULL THEN 'gt' END AS candidate_id,
+       'ground_truth' AS generator, o.gt_box3d.center_cam AS center_cam, o.gt_box3d.dimensions AS dimensions,
+       o.gt_box3d.R_cam AS R_cam, 1.0 - coalesce(o.gt_box3d.visibility, 1.0) AS occlusion_ratio,
+       p.n_points, g.K_px AS K_work, g.working_width
+FROM annotations a
+JOIN export_image_ids e USING (image_id)
+JOIN images i USING (image_id)
+JOIN export_categories c USING (category_id)
+LEFT JOIN objects o USING (annotation_id)
+LEFT JOIN geometry g USING (image_id)
+LEFT JOIN object_points p USING (annotation_id)
+WHERE a.link_to IS NULL
+ORDER BY a.annotation_id
+"""
+
+
 def original_K(row: dict[str, Any]) -> np.ndarray:
     """K of the original image: the geometry stage's (the dataset's, EXIF or default) scaled back to the
     original resolution; the default when the image has no geometry row."""
@@ -208,9 +232,10 @@ class _JsonArrayWriter:
 
 def export_split(ws: Workspace, split: str, out_dir: Path, fmt: str = "omni3d", copy_images: bool = False,
                  depth: bool = True) -> ExportReport:
-    """Write one split. fmt: omni3d (JSON) | parquet | predictions."""
-    if fmt not in ("omni3d", "parquet", "predictions"):
-        raise ExportError(f"unknown format {fmt!r}: omni3d | parquet | predictions")
+    """Write one split. fmt: omni3d (JSON) | parquet | predictions | gt (the ingested ground truth, same ids)."""
+    if fmt not in ("omni3d", "parquet", "predictions", "gt"):
+        raise ExportError(f"unknown format {fmt!r}: omni3d | parquet | predictions | gt")
+    ann_sql = GT_ANNOTATIONS_SQL if fmt == "gt" else ANNOTATIONS_SQL
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     report = ExportReport(split, out_dir)
@@ -218,12 +243,15 @@ def export_split(ws: Workspace, split: str, out_dir: Path, fmt: str = "omni3d", 
     try:
         con.execute("SET preserve_insertion_order = true")
         _prepare(con, split)
-        categories = [{"id": int(i), "name": c} for c, i in con.execute(
-            "SELECT category_id, int_id FROM export_categories ORDER BY int_id").fetchall()]
+        # val/test: categories with too few sampled images are flagged, and the evaluator skips them.
+        categories = [{"id": int(i), "name": c, "rare_category": bool(rare)} for c, i, rare in con.execute(
+            "SELECT e.category_id, e.int_id, coalesce(s.rare_category, false) FROM export_categories e "
+            "LEFT JOIN split_categories s ON s.category_id = e.category_id AND s.split = ? ORDER BY e.int_id",
+            [split]).fetchall()]
         if fmt == "predictions":
             return _export_predictions(con, out_dir, split, report)
         tmp = out_dir / f".{split}.{fmt}.partial"
-        final = out_dir / (f"{split}.json" if fmt == "omni3d" else f"{split}")
+        final = out_dir / {"omni3d": f"{split}.json", "gt": f"{split}_gt.json"}.get(fmt, split)
         if fmt == "parquet":
             return _export_parquet(ws, con, final, categories, report, depth)
         with open(tmp, "w") as fh:
@@ -243,7 +271,7 @@ def export_split(ws: Workspace, split: str, out_dir: Path, fmt: str = "omni3d", 
                         report.depth_maps += 1
             fh.write('\n],\n"annotations":[\n')
             w = _JsonArrayWriter(fh)
-            for batch in _batches(con, ANNOTATIONS_SQL):
+            for batch in _batches(con, ann_sql):
                 for rec in annotation_records(batch):
                     w.write(rec)
                     report.annotations += 1
