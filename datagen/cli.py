@@ -20,6 +20,9 @@ config_app = typer.Typer(help="Inspect the workspace configuration.", no_args_is
 ingest_app = typer.Typer(help="Ingest 2D (COCO-format) or 3D (Omni3D-format) annotation files.",
                          no_args_is_help=True)
 eval_app = typer.Typer(help="Evaluate candidates or predictions against ground truth.", no_args_is_help=True)
+priors_app = typer.Typer(help="Per-category 3D size priors (LLM estimates, user files, builtin).",
+                         no_args_is_help=True)
+app.add_typer(priors_app, name="priors")
 app.add_typer(config_app, name="config")
 app.add_typer(eval_app, name="eval")
 app.add_typer(ingest_app, name="ingest")
@@ -305,6 +308,67 @@ def ingest_omni3d_cmd(
         _fail(str(e))
     ws.refresh_catalog()
     _ingest_summary(report, as_json)
+
+
+# -- size priors ----------------------------------------------------------------------------------
+@priors_app.command("estimate")
+def priors_estimate(
+    workspace: WorkspaceOpt = None,
+    set_: SetOpt = None,
+    offline: Annotated[bool, typer.Option("--offline", help="answer from the cache only; list misses")] = False,
+    force: Annotated[bool, typer.Option("--force", help="ask again for every category without a user prior")] = False,
+) -> None:
+    """Ask the [llm] endpoint (GPT-4.1-mini, temperature 0) for each category's size ranges.
+
+    Example: DATAGEN_LLM_BASE_URL=http://127.0.0.1:8000/v1 datagen priors estimate -w ws
+    """
+    from datagen.priors import estimate_priors
+
+    ws = _open(workspace)
+    report = estimate_priors(ws, ws.config(set_), offline=offline, progress=True, force=force)
+    for line in report.lines:
+        console.print(line)
+    ws.refresh_catalog()
+    if report.failed:
+        err_console.print(f"{len(report.failed)} categories failed; see datagen sql \"SELECT * FROM errors "
+                          "WHERE stage = 'priors'\"")
+        raise typer.Exit(1)
+
+
+@priors_app.command("import")
+def priors_import(
+    file: Annotated[Path | None, typer.Argument(help="CSV or JSON priors file")] = None,
+    builtin: Annotated[bool, typer.Option("--builtin", help="load the packaged builtin priors")] = False,
+    workspace: WorkspaceOpt = None,
+) -> None:
+    """Import user priors (they win over LLM and builtin ones).
+
+    Example: datagen priors import -w ws my_priors.csv
+    """
+    from datagen.priors import PriorsFileError, import_priors, load_builtin_priors
+
+    ws = _open(workspace)
+    try:
+        if not (builtin or file):
+            _fail("give FILE or --builtin")
+        n = load_builtin_priors(ws) if builtin else import_priors(ws, file)
+    except (PriorsFileError, FileNotFoundError) as e:
+        _fail(str(e))
+    ws.refresh_catalog()
+    console.print(f"imported {n} priors")
+
+
+@priors_app.command("export")
+def priors_export(file: Path, workspace: WorkspaceOpt = None) -> None:
+    """Write the effective priors (user > llm > builtin) to a CSV or JSON file (re-importable).
+
+    Example: datagen priors export -w ws priors.csv
+    """
+    from datagen.priors import export_priors
+
+    ws = _open(workspace)
+    n = export_priors(ws, file, ws.config())
+    console.print(f"wrote {n} priors to {file}")
 
 
 # -- evaluation -----------------------------------------------------------------------------------

@@ -6,6 +6,9 @@ run, is recorded in ``stage_runs`` with an ``input_key``: a fingerprint of the s
 config section, the keys of the stages it runs after, and the ingest batches of the shard. A run
 skips records whose key matches, redoes failed, missing and stale ones, and ``--force`` redoes all.
 
+Table stages also fingerprint the parts of the tables they read (name, size, mtime), so data written
+outside the engine (imported priors, LLM estimates) makes them stale too.
+
 Per-row failures become ``errors`` rows and the shard goes on; an exception outside a row fails the
 shard, which is recorded as failed while the other shards finish.
 
@@ -30,7 +33,7 @@ from pydantic import BaseModel
 
 from datagen.config import Config
 from datagen.store import Workspace, shard_part_name
-from schemas import ErrorRow, Row, StageRunRow, arrow_schema, rows_to_table
+from schemas import TABLES, ErrorRow, Row, StageRunRow, arrow_schema, rows_to_table
 
 STAGES: dict[str, type[Stage]] = {}
 TABLE_SHARD = -1
@@ -158,12 +161,21 @@ class Planner:
         stage = get_stage(stage_name)
         if stage.kind == "table":
             upstream = [self.table_input_key(u) for u in stage.after]
-            key = _h(stage_name, self.config_hash(stage), upstream, sorted(self._ingest_key.items()))
+            key = _h(stage_name, self.config_hash(stage), upstream, sorted(self._ingest_key.items()),
+                     [self.parts_fingerprint(t, stage_name) for t in stage.inputs if t in TABLES])
         else:
             upstream = [self.key(u, shard) for u in stage.after]
             key = _h(stage_name, self.config_hash(stage), upstream, self._ingest_key.get(shard, ""))
         self._cache[ck] = key
         return key
+
+    def parts_fingerprint(self, table: str, own_stage: str) -> str:
+        """Names, sizes and mtimes of a table's parts, except those ``own_stage`` writes itself.
+
+        Table stages also read tables written outside any stage (priors imported by a user, LLM
+        estimates): a change there must make them stale, though no config or upstream key moved."""
+        parts = [p for p in self.ws.parts(table) if not p.name.startswith(f"{own_stage}-")]
+        return _h([(p.name, (st := p.stat()).st_size, st.st_mtime_ns) for p in parts])
 
     def table_input_key(self, stage_name: str) -> str:
         """The fingerprint of everything a stage produced: one key for a table stage, all shards otherwise."""

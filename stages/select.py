@@ -69,7 +69,7 @@ ORDER BY o.annotation_id
 class SelectStage(TableStage):
     name = "select"
     version = 1
-    after = ("rules",)
+    after = ("rules", "sizes")
     inputs = ("candidates_rotated", "filter_results", "objects")
     outputs = (SelectionRow,)
     config_section = "select"

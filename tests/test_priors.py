@@ -1,0 +1,323 @@
+"""Size priors: LLM estimation against the fake OpenAI server, import/export, builtin file, config."""
+
+from __future__ import annotations
+
+import json
+import re
+import threading
+from pathlib import Path
+
+import pytest
+
+import stages.sizes  # noqa: F401 - registers the priors stage and the [priors]/[llm]/[vlm]/[sizes] sections
+from datagen.config import SECTIONS, render_toml
+from datagen.priors import (
+    CACHE_FILE,
+    PriorsFileError,
+    builtin_prior_rows,
+    effective_priors,
+    estimate_priors,
+    export_priors,
+    import_priors,
+    read_priors,
+)
+from datagen.store import Workspace
+from datagen.synth.shapes import CATEGORIES
+from schemas import AnnotationRow, rows_to_table
+from stages.sizes import PriorsStage
+
+try:  # `python -m pytest` puts the repo root on sys.path; plain `pytest` puts tests/ there
+    from tests.fake_openai_server import Behaviour, FakeOpenAIServer, chat_completion, malformed, status
+except ModuleNotFoundError:
+    from fake_openai_server import Behaviour, FakeOpenAIServer, chat_completion, malformed, status  # type: ignore
+
+GOOD = {"shortest_min": 0.4, "shortest_max": 0.6, "middle_min": 0.45, "middle_max": 0.7, "longest_min": 0.8,
+        "longest_max": 1.2, "is_flat": False, "is_elongated": False, "max_depth_width_ratio": 2.5,
+        "size_class": "fixed"}
+MIN_GT_MAX = {**GOOD, "shortest_min": 0.9}  # schema-invalid: shortest_min > shortest_max
+CATEGORY_RE = re.compile(r'Object category: "([^"]+)"')
+
+
+@pytest.fixture(autouse=True)
+def _no_proxy_no_key(monkeypatch: pytest.MonkeyPatch) -> None:
+    # A proxy from the environment would swallow loopback requests; a real key must never be sent.
+    for var in ("HTTP_PROXY", "HTTPS_PROXY", "ALL_PROXY", "http_proxy", "https_proxy", "all_proxy"):
+        monkeypatch.delenv(var, raising=False)
+    for var in ("OPENAI_API_KEY", "DATAGEN_LLM_BASE_URL", "DATAGEN_LLM_MODEL", "DATAGEN_LLM_API_KEY_ENV"):
+        monkeypatch.delenv(var, raising=False)
+
+
+def category_of(request_json: dict) -> str:
+    m = CATEGORY_RE.search(request_json["messages"][1]["content"])
+    assert m, request_json["messages"]
+    return m.group(1)
+
+
+class ScriptedLLM:
+    """Per-category behaviour: a list consumed one per request, the last entry repeating."""
+
+    def __init__(self, script: dict[str, list[Behaviour]]):
+        self.script = script
+        self.seen: dict[str, int] = {}
+        self._lock = threading.Lock()
+
+    def __call__(self, request_json: dict) -> Behaviour:
+        cat = category_of(request_json)
+        with self._lock:
+            i = self.seen.get(cat, 0)
+            self.seen[cat] = i + 1
+        plan = self.script.get(cat, [good()])
+        return plan[min(i, len(plan) - 1)]
+
+
+def good(**changes: object) -> Behaviour:
+    return Behaviour(200, chat_completion(json.dumps({**GOOD, **changes})))
+
+
+def make_ws(root: Path, categories: list[str], source: str = "coco") -> Workspace:
+    ws = Workspace.init(root)
+    anns = [AnnotationRow(annotation_id=f"{source}:{i}", image_id="img:0", shard=0, source=source,
+                          source_annotation_id=str(i), category_id=c, bbox_xyxy=[0, 0, 10, 10], area=100.0,
+                          ingest_batch="b0") for i, c in enumerate(categories)]
+    ws.write_part("annotations", "ingest-b0.parquet", rows_to_table(AnnotationRow, anns))
+    return ws
+
+
+def llm_sets(base_url: str) -> list[str]:
+    """Fast failure paths: tiny backoffs, two retries, one re-ask."""
+    return [f"llm.base_url={json.dumps(base_url)}", "llm.backoff_base_s=0.001", "llm.backoff_max_s=0.01",
+            "llm.max_retries=2", "llm.max_reasks=1", "llm.timeout_s=5.0", "llm.requests_per_minute=0"]
+
+
+def errors_of(ws: Workspace) -> dict[str, dict]:
+    return {r["key"]: r for r in ws.query("SELECT * FROM errors WHERE stage = 'priors'").to_pylist()}
+
+
+def test_estimate_retries_and_records_errors(tmp_path):
+    script = ScriptedLLM({
+        "chair": [good()],
+        "cup": [status(500), good(shortest_min=0.05, shortest_max=0.1, middle_min=0.06, middle_max=0.12,
+                                  longest_min=0.08, longest_max=0.15)],
+        "lamp": [Behaviour(429, {"error": {"message": "slow down"}}, 0.0, {"Retry-After": "0"}), good()],
+        "sofa": [malformed()],
+        "table": [Behaviour(200, chat_completion(json.dumps(MIN_GT_MAX)))],
+        "bed": [status(500)],
+    })
+    ws = make_ws(tmp_path / "ws", ["chair", "cup", "lamp", "sofa", "table", "bed", "chair"])
+    with FakeOpenAIServer(script) as srv:
+        config = ws.config(llm_sets(srv.base_url))
+        rep = estimate_priors(ws, config, progress=False)
+        first_requests = srv.request_count
+
+        assert rep.categories == 6 and sorted(rep.requested) == ["bed", "chair", "cup", "lamp", "sofa", "table"]
+        assert rep.estimated == 3 and rep.retries >= 4  # cup 1, lamp 1, bed 2
+        assert set(rep.failed) == {"sofa", "table", "bed"}
+        assert rep.failed["sofa"].startswith("invalid_output") and rep.failed["table"].startswith("invalid_output")
+        assert rep.failed["bed"].startswith("http_status")
+        assert any("3 failed" in line for line in rep.lines)
+
+        errors = errors_of(ws)
+        assert set(errors) == {"sofa", "table", "bed"}
+        assert errors["table"]["kind"] == "invalid_output" and "shortest_min" in errors["table"]["message"]
+        assert "not valid JSON" in errors["sofa"]["message"]
+        assert errors["bed"]["kind"] == "http_status" and "500" in errors["bed"]["message"]
+
+        rows = {r["category_id"]: r for r in read_priors(ws, "llm").to_pylist()}
+        assert set(rows) == {"chair", "cup", "lamp"}
+        cup = rows["cup"]
+        assert (cup["model"], cup["prompt_version"], cup["origin"]) == ("gpt-4.1-mini", "v1", "llm")
+        assert json.loads(cup["raw_reply"])["longest_max"] == 0.15 and cup["longest_max"] == 0.15
+
+        body = srv.requests[0]
+        assert body["model"] == "gpt-4.1-mini" and body["temperature"] == 0.0
+        assert body["response_format"]["json_schema"]["strict"] is True
+        assert "generous" in body["messages"][0]["content"] and "JSON object only" in body["messages"][0]["content"]
+
+        # The failures recover: a rerun asks only about them, and their error rows go away.
+        script.script = {}
+        rep2 = estimate_priors(ws, config, progress=False)
+        assert sorted(rep2.requested) == ["bed", "sofa", "table"] and rep2.estimated == 3 and rep2.ok
+        assert srv.request_count == first_requests + 3
+        assert errors_of(ws) == {}
+        assert len(read_priors(ws, "llm")) == 6
+
+
+def test_cache_makes_second_run_send_nothing(tmp_path):
+    ws = make_ws(tmp_path / "ws", ["chair", "cup", "lamp"])
+    with FakeOpenAIServer(ScriptedLLM({})) as srv:
+        config = ws.config(llm_sets(srv.base_url))
+        rep = estimate_priors(ws, config, progress=False)
+        assert rep.sent == 3 and rep.from_cache == 0 and srv.request_count == 3
+        assert (ws.root / CACHE_FILE).exists()
+        # Nothing lacks a prior: nothing to ask.
+        rep = estimate_priors(ws, config, progress=False)
+        assert rep.requested == [] and srv.request_count == 3
+        # Asking again (force, or after losing the table) is answered from the cache.
+        rep = estimate_priors(ws, config, progress=False, force=True)
+        assert rep.sent == 0 and rep.from_cache == 3 and rep.estimated == 3 and srv.request_count == 3
+        ws.remove_parts("size_priors", "llm.parquet")
+        rep = estimate_priors(ws, config, progress=False)
+        assert rep.sent == 0 and rep.from_cache == 3 and srv.request_count == 3
+        # A new prompt is a new question: cache misses, requests go out.
+        rep = estimate_priors(ws, ws.config([*llm_sets(srv.base_url), "priors.prompt_version=v2",
+                                             'priors.system_prompt="Be terse. JSON only."']), progress=False)
+        assert rep.sent == 3 and srv.request_count == 6
+        assert {r["prompt_version"] for r in read_priors(ws, "llm").to_pylist()} == {"v2"}
+
+
+def test_offline_lists_misses(tmp_path):
+    ws = make_ws(tmp_path / "ws", ["chair", "cup", "lamp"])
+    with FakeOpenAIServer(ScriptedLLM({})) as srv:
+        config = ws.config(llm_sets(srv.base_url))
+        estimate_priors(ws, config, progress=False, categories=["chair"])
+        assert srv.request_count == 1
+        ws.remove_parts("size_priors", "llm.parquet")
+        rep = estimate_priors(ws, config, offline=True, progress=False)
+        assert srv.request_count == 1  # offline: nothing sent
+    assert sorted(rep.misses) == ["cup", "lamp"] and rep.estimated == 1 and rep.from_cache == 1
+    assert {k: e["kind"] for k, e in errors_of(ws).items()} == {"cup": "cache_miss", "lamp": "cache_miss"}
+    assert any("not in the cache: " in line for line in rep.lines)
+
+
+def test_prompt_names_category_and_synonyms(tmp_path):
+    from datagen.priors import Category, prior_request
+
+    ws = make_ws(tmp_path / "ws", ["couch"])
+    cfg = ws.config()["priors"]
+    req = prior_request(Category("couch", "couch", ["sofa", "couch"]), cfg)  # type: ignore[arg-type]
+    user = req.messages[1]["content"]
+    assert 'Object category: "couch" (also called: sofa).' in user and "{name}" not in user
+    assert req.params == {"temperature": 0.0} and req.request_id == "couch"
+
+
+CSV_HEADER = ("category_id,shortest_min,shortest_max,middle_min,middle_max,longest_min,longest_max,is_flat,"
+              "is_elongated,max_depth_width_ratio,size_class\n")
+
+
+def test_import_export_roundtrip(tmp_path):
+    ws = make_ws(tmp_path / "ws", ["chair", "rug"])
+    f = tmp_path / "mine.csv"
+    f.write_text(CSV_HEADER + "Chair,0.4,0.6,0.45,0.7,0.8,1.2,false,false,2.5,fixed\n"
+                 "rug,0.005,0.03,0.6,3,0.9,4,true,false,6,variable\n")
+    assert import_priors(ws, f) == 2
+    rows = {r["category_id"]: r for r in read_priors(ws, "user").to_pylist()}
+    assert set(rows) == {"chair", "rug"}  # ids normalized like the vocabulary
+    assert rows["rug"]["is_flat"] is True and rows["rug"]["size_class"] == "variable"
+    assert json.loads(rows["chair"]["raw_reply"])["category_id"] == "Chair"
+
+    out_json, out_csv = tmp_path / "out.json", tmp_path / "out.csv"
+    cfg = ws.config(["priors.builtin=false"])
+    assert export_priors(ws, out_json, cfg) == 2 and export_priors(ws, out_csv, cfg) == 2
+    for path in (out_json, out_csv):
+        ws2 = make_ws(tmp_path / f"ws-{path.suffix[1:]}", ["chair"])
+        assert import_priors(ws2, path) == 2
+        a = read_priors(ws, "user").drop_columns(["raw_reply", "updated_at"]).to_pylist()
+        b = read_priors(ws2, "user").drop_columns(["raw_reply", "updated_at"]).to_pylist()
+        assert a == b
+
+    # A second import merges: its categories replace, the others stay.
+    g = tmp_path / "more.json"
+    g.write_text(json.dumps({"rug": {**GOOD, "longest_max": 5.0}, "lamp": GOOD}))
+    assert import_priors(ws, g) == 2
+    rows = {r["category_id"]: r for r in read_priors(ws, "user").to_pylist()}
+    assert set(rows) == {"chair", "rug", "lamp"} and rows["rug"]["longest_max"] == 5.0
+
+
+@pytest.mark.parametrize("bad, expect", [
+    ({"shortest_min": 0.9}, "shortest_min 0.9 > shortest_max"),
+    ({"middle_max": 0.5}, "axes not ordered"),
+    ({"shortest_min": -0.1}, "greater than 0"),
+    ({"size_class": "huge"}, "size_class"),
+    ({"shortest_mn": 0.1}, "unknown fields ['shortest_mn']"),
+    ({"max_depth_width_ratio": None}, "missing ['max_depth_width_ratio']"),
+])
+def test_import_rejects_invalid(tmp_path, bad, expect):
+    ws = make_ws(tmp_path / "ws", ["chair"])
+    f = tmp_path / "bad.json"
+    f.write_text(json.dumps([{"category_id": "lamp", **GOOD}, {"category_id": "chair", **GOOD, **bad}]))
+    with pytest.raises(PriorsFileError) as e:
+        import_priors(ws, f)
+    assert expect in str(e.value) and "record 2 (chair)" in str(e.value)
+    assert read_priors(ws).num_rows == 0  # all or nothing
+
+
+def test_user_prior_overrides_and_is_not_reestimated(tmp_path):
+    ws = make_ws(tmp_path / "ws", ["chair", "cup"])
+    with FakeOpenAIServer(ScriptedLLM({})) as srv:
+        config = ws.config([*llm_sets(srv.base_url), "priors.builtin=false"])
+        estimate_priors(ws, config, progress=False)
+        f = tmp_path / "u.json"
+        f.write_text(json.dumps([{"category": "chair", **GOOD, "longest_max": 3.0}]))
+        import_priors(ws, f)
+        eff = {r["category_id"]: r for r in effective_priors(ws, config).to_pylist()}
+        assert eff["chair"]["origin"] == "user" and eff["chair"]["longest_max"] == 3.0
+        assert eff["cup"]["origin"] == "llm"
+        rep = estimate_priors(ws, config, progress=False, force=True)
+        assert rep.requested == ["cup"]
+
+
+def test_builtin_priors_cover_the_synthetic_demo():
+    rows = {r.category_id: r for r in builtin_prior_rows()}
+    for spec in CATEGORIES:
+        p = rows[spec.name]
+        lo = sorted([spec.size_u[0], spec.size_v[0], spec.size_z[0]])
+        hi = sorted([spec.size_u[1], spec.size_v[1], spec.size_z[1]])
+        t = 1.5 if p.size_class == "fixed" else 3.0
+        for axis, a, b in zip(("shortest", "middle", "longest"), lo, hi, strict=True):
+            if axis == "shortest" and (p.is_flat or p.is_elongated):
+                continue
+            # The demo's objects are realistic, so their extremes pass the absolute filter.
+            assert getattr(p, f"{axis}_min") / t <= a and b <= getattr(p, f"{axis}_max") * t, (spec.name, axis)
+    assert rows["couch"].longest_max == rows["sofa"].longest_max  # synonyms share the entry
+
+
+def test_priors_stage_offline_by_default_and_llm_backend(tmp_path):
+    ws = make_ws(tmp_path / "ws", ["chair", "unicorn"])
+    with FakeOpenAIServer(ScriptedLLM({"unicorn": [status(400)]})) as srv:
+        out = PriorsStage().run(ws, ws.config(llm_sets(srv.base_url)))
+        assert srv.request_count == 0  # backend builtin never calls the model
+        assert out.summary["by_origin"]["builtin"] == 1 and out.summary["no_prior_categories"] == ["unicorn"]
+        assert read_priors(ws, "builtin").num_rows == len(builtin_prior_rows())
+        out = PriorsStage().run(ws, ws.config([*llm_sets(srv.base_url), "priors.backend=llm"]))
+        assert srv.request_count == 2 and out.errors == 1
+        assert out.summary["by_origin"] == {"user": 0, "llm": 1, "builtin": 0}  # llm chair beats builtin chair
+        assert errors_of(ws)["unicorn"]["kind"] == "http_status"
+        out = PriorsStage().run(ws, ws.config([*llm_sets(srv.base_url), "priors.builtin=false"]))
+        assert read_priors(ws, "builtin").num_rows == 0
+
+
+def test_config_sections(monkeypatch):
+    llm, vlm = SECTIONS["llm"](), SECTIONS["vlm"]()
+    assert (llm.model, llm.temperature) == ("gpt-4.1-mini", 0.0) and vlm.model == "Qwen3.5-9B"
+    for name in ("priors", "sizes", "llm", "vlm"):
+        missing = [k for k, f in SECTIONS[name].model_fields.items() if not f.description]
+        assert not missing, (name, missing)
+    s = SECTIONS["sizes"]()
+    assert (s.fixed_tolerance, s.variable_tolerance, s.fine_grained_fixed_tolerance,
+            s.fine_grained_variable_tolerance, s.fine_grained_sources) == (1.5, 3.0, 2.5, 5.0, ["v3det"])
+
+
+def test_env_overrides_and_toml(tmp_path, monkeypatch):
+    monkeypatch.setenv("DATAGEN_VLM_MODEL", "my-vlm")
+    ws = Workspace.init(tmp_path / "ws")
+    config = ws.config()
+    assert config["vlm"].model == "my-vlm" and config["llm"].model == "gpt-4.1-mini"  # type: ignore[attr-defined]
+    text = render_toml(config)
+    assert "[priors]" in text and "[sizes]" in text and "min_axis_proportion = 0.05" in text
+
+
+def test_vocabulary_from_categories_view(tmp_path):
+    from datagen.priors import vocabulary
+    from schemas import CategorySourceRow
+
+    ws = make_ws(tmp_path / "ws", ["couch", "zebra"])
+    cats = [CategorySourceRow(category_id="couch", name="couch", source="coco", source_category_id="63",
+                              source_name="couch", ingest_batch="b0"),
+            CategorySourceRow(category_id="couch", name="couch", source="lvis", source_category_id="982",
+                              source_name="sofa", synonyms=["sofa", "couch"], ingest_batch="b1"),
+            CategorySourceRow(category_id="lamp", name="lamp", source="lvis", source_category_id="7",
+                              source_name="lamp", ingest_batch="b1")]
+    ws.write_part("category_sources", "ingest-b0.parquet", rows_to_table(CategorySourceRow, cats))
+    vocab = {c.category_id: c for c in vocabulary(ws)}
+    assert set(vocab) == {"couch", "lamp", "zebra"}  # the vocabulary, plus annotated categories missing there
+    assert "sofa" in vocab["couch"].synonyms and vocab["zebra"].synonyms == []
