@@ -84,13 +84,16 @@ def load_depth_m(path: Path, png_scale: float = 0.001) -> np.ndarray:
 
 
 def check_depth(path: Path, width: int, height: int, png_scale: float) -> float:
-    """Check a depth map against its image (size, sign, at least one measurement); returns its
-    depth_scale. Raises DepthError."""
+    """Check a depth map against its image (size: the image's or a uniform scaling of it; sign; at least
+    one measurement); returns its depth_scale. Raises DepthError."""
     a = read_depth_raw(path)
-    if a.shape != (height, width):
+    # A uniformly scaled map (a sensor at a lower resolution) is fine: it sets the working resolution.
+    dh, dw = a.shape
+    if dh != round(height * dw / width):
         shape = "x".join(str(s) for s in a.shape[::-1])
         raise DepthError(
-            "depth_size_mismatch", f"depth map {path.name} is {shape} but the image is {width}x{height}"
+            "depth_size_mismatch",
+            f"depth map {path.name} is {shape} but the image is {width}x{height} (not a uniform scaling of it)",
         )
     finite = np.isfinite(a)
     negative = int((a[finite] < 0).sum()) if a.dtype.kind == "f" or a.dtype.kind == "i" else 0
