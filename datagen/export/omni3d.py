@@ -12,6 +12,9 @@ so every annotation marked valid passes Omni3D's loader. Crowd annotations are e
 regions. Unknown values are −1, never 0. Ids are dense integers over the sorted string ids, kept
 beside them as ``datagen_id``; categories get one id map per export.
 
+Depth maps go beside the JSON as ``depth/{split}/{dataset_id}_{image_id}.npz`` (key ``depth``,
+float32 millimetres at the original image resolution, 0 = no measurement), WildDet3D's layout.
+
 The writer streams: rows come from DuckDB in batches and are written as they arrive, so memory
 does not grow with the export.
 """
@@ -31,9 +34,12 @@ import pyarrow as pa
 from datagen.geometry.boxes import box_corners
 from datagen.geometry.camera import default_intrinsics, project_boxes, scale_intrinsics
 from datagen.store import Workspace
+from schemas import Source
 from schemas.omni3d import omni3d_ignore_reasons
 
 SPLITS = ("train_human", "train_synthetic", "val", "test", "all")
+# Omni3D's dataset_id is an integer; ours is the source's position in the Source enum (stable).
+DATASET_IDS = {s.value: i for i, s in enumerate(Source)}
 BATCH = 50_000
 UNKNOWN3 = [-1.0, -1.0, -1.0]
 
@@ -262,7 +268,8 @@ def export_split(ws: Workspace, split: str, out_dir: Path, fmt: str = "omni3d", 
             for batch in _batches(con, IMAGES_SQL):
                 for r in batch.to_pylist():
                     K = original_K(r)
-                    w.write({"id": r["int_id"], "dataset_id": r["source"], "file_path": _image_path(r, out_dir,
+                    w.write({"id": r["int_id"], "dataset_id": DATASET_IDS.get(r["source"], -1),
+                             "dataset_name": r["source"], "file_path": _image_path(r, out_dir,
                              copy_images), "width": r["width"], "height": r["height"], "K": K.tolist(),
                              "src_90_rotate": 0, "src_flagged": False, "datagen_id": r["image_id"]})
                     report.images += 1
@@ -300,7 +307,7 @@ def _write_depth(ws: Workspace, r: dict, folder: Path) -> None:
     import cv2
 
     folder.mkdir(parents=True, exist_ok=True)
-    path = folder / f"{r['source']}_{r['int_id']}.npz"
+    path = folder / f"{DATASET_IDS.get(r['source'], -1)}_{r['int_id']}.npz"
     if path.exists():
         return
     d = np.load(ws.abspath(r["depth_artifact"]))
@@ -340,7 +347,8 @@ def _export_parquet(ws, con, folder: Path, categories, report: ExportReport, dep
     images = []
     for batch in _batches(con, IMAGES_SQL):
         for r in batch.to_pylist():
-            images.append({"id": r["int_id"], "dataset_id": r["source"], "file_path": r["file_path"],
+            images.append({"id": r["int_id"], "dataset_id": DATASET_IDS.get(r["source"], -1),
+                           "dataset_name": r["source"], "file_path": r["file_path"],
                            "width": r["width"], "height": r["height"], "K": original_K(r).tolist(),
                            "src_90_rotate": 0, "src_flagged": False, "datagen_id": r["image_id"]})
             if depth and r["depth_artifact"]:
