@@ -189,7 +189,12 @@ def _render_model(model: BaseModel, table) -> None:
         if dumped[key] is None:
             table.add(tomlkit.comment(f"{key} = (unset)  # {info.description or ''}"))
             continue
-        item = tomlkit.item(dumped[key])
+        if isinstance(dumped[key], dict):
+            # Inline, so the key keeps its comment (a sub-table would drop it).
+            item = tomlkit.inline_table()
+            item.update(dumped[key])
+        else:
+            item = tomlkit.item(dumped[key])
         if info.description:
             item.comment(info.description)
         table.add(key, item)
