@@ -14,6 +14,7 @@ worker processes never contend for the catalog file's lock.
 
 from __future__ import annotations
 
+import hashlib
 import os
 import re
 import shutil
@@ -193,6 +194,7 @@ class Workspace:
     def connect(self) -> duckdb.DuckDBPyConnection:
         """An in-memory DuckDB connection with a view per table and every derived view."""
         con = duckdb.connect()
+        con.execute("SET enable_progress_bar = false")
         self._create_views(con, temporary=True)
         return con
 
@@ -260,6 +262,18 @@ class Workspace:
         p = self.artifacts_dir / kind / name
         p.parent.mkdir(parents=True, exist_ok=True)
         return p
+
+    def write_artifact(self, kind: str, data: bytes, suffix: str) -> str:
+        """Store bytes content-addressed under ``artifacts/<kind>/`` (atomic; the same bytes are written
+        once, so reruns and shards agree); return the workspace-relative path."""
+        name = hashlib.blake2b(data, digest_size=16).hexdigest()
+        path = self.artifact_path(kind, f"{name[:2]}/{name}{suffix}")
+        if not path.exists():
+            self.tmp_dir.mkdir(exist_ok=True)
+            tmp = self.tmp_dir / f"{uuid.uuid4().hex}{suffix}"
+            tmp.write_bytes(data)
+            os.replace(tmp, path)
+        return self.relpath(path)
 
     def relpath(self, path: Path) -> str:
         return str(Path(path).resolve().relative_to(self.root))

@@ -13,10 +13,7 @@ checkpoints and are not implemented here.
 
 from __future__ import annotations
 
-import hashlib
 import io
-import os
-import uuid
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -128,14 +125,7 @@ def save_points_artifact(ws: Workspace, arrays: dict[str, np.ndarray]) -> str:
     """One content-addressed .npz per image holding every object's points and anchors (float32)."""
     buf = io.BytesIO()
     np.savez(buf, **{k: v.astype(np.float32) for k, v in sorted(arrays.items())})
-    data = buf.getvalue()
-    name = hashlib.blake2b(data, digest_size=16).hexdigest()
-    path = ws.artifact_path("points", f"{name[:2]}/{name}.npz")
-    if not path.exists():
-        tmp = ws.tmp_dir / f"{uuid.uuid4().hex}.npz"
-        tmp.write_bytes(data)
-        os.replace(tmp, path)
-    return ws.relpath(path)
+    return ws.write_artifact("points", buf.getvalue(), ".npz")
 
 
 def fit_to_row(fit: FitResult, obj: dict, generator: str, pts: ObjectPoints, model=RawCandidateRow, step="raw",

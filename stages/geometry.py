@@ -12,10 +12,7 @@
 
 from __future__ import annotations
 
-import hashlib
 import io
-import os
-import uuid
 from pathlib import Path
 from typing import Any
 
@@ -72,17 +69,10 @@ def merge_source_facts(sources: list[dict]) -> dict[str, dict[str, Any]]:
 
 
 def save_depth_artifact(ws: Workspace, depth_m: np.ndarray) -> str:
-    """Write depth as a content-addressed .npy (atomic); return its workspace-relative path."""
+    """Depth as a content-addressed float32 .npy in metres; returns its workspace-relative path."""
     buf = io.BytesIO()
     np.save(buf, depth_m.astype(np.float32), allow_pickle=False)
-    data = buf.getvalue()
-    name = hashlib.blake2b(data, digest_size=16).hexdigest()
-    path = ws.artifact_path("depth", f"{name[:2]}/{name}.npy")
-    if not path.exists():
-        tmp = ws.tmp_dir / f"{uuid.uuid4().hex}.npy"
-        tmp.write_bytes(data)
-        os.replace(tmp, path)
-    return ws.relpath(path)
+    return ws.write_artifact("depth", buf.getvalue(), ".npy")
 
 
 @register_stage

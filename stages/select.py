@@ -80,7 +80,7 @@ class SelectStage(TableStage):
         try:
             ws.write_part_from_query("selections", "select-table.parquet", select_sql(cfg), con)
             n, chosen = con.execute(
-                "SELECT count(*), count(candidate_id) FROM selections WHERE method = 'policy'").fetchone()
+                "SELECT count(*), count(candidate_id) FROM selections WHERE method = 'policy'").fetchall()[0]
             by_gen = con.execute(
                 "SELECT c.generator, count(*) FROM selections s JOIN candidates_rotated c USING (candidate_id) "
                 "WHERE s.method = 'policy' GROUP BY 1 ORDER BY 2 DESC").fetchall()

@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import orjson
 import pyarrow as pa
 
 from datagen.geometry.boxes import box_corners
@@ -41,6 +42,7 @@ SPLITS = ("train_human", "train_synthetic", "val", "test", "all")
 # Omni3D's dataset_id is an integer; ours is the source's position in the Source enum (stable).
 DATASET_IDS = {s.value: i for i, s in enumerate(Source)}
 BATCH = 50_000
+MEMORY_LIMIT = "1GB"
 UNKNOWN3 = [-1.0, -1.0, -1.0]
 
 
@@ -80,12 +82,23 @@ def _prepare(con, split: str) -> None:
     if split.startswith("train"):
         leak = con.execute(
             "SELECT count(*) FROM images i JOIN export_images e USING (image_id) WHERE i.file_key IN "
-            "(SELECT i2.file_key FROM splits s JOIN images i2 USING (image_id))").fetchone()[0]
+            "(SELECT i2.file_key FROM splits s JOIN images i2 USING (image_id))").fetchall()[0][0]
         if leak:
             raise ExportError(f"{leak} {split} images share a file with val/test images; refusing to export")
     con.execute("""
         CREATE OR REPLACE TEMP TABLE export_image_ids AS
         SELECT image_id, CAST(row_number() OVER (ORDER BY image_id) AS BIGINT) AS int_id FROM export_images""")
+    # Narrow tables first (ids, status, selection); the wide rows are then read chunk by chunk.
+    con.execute("""
+        CREATE OR REPLACE TEMP TABLE export_ann AS
+        SELECT annotation_id, image_id, category_id,
+               CAST(row_number() OVER (ORDER BY annotation_id) AS BIGINT) AS ann_int_id
+        FROM annotations JOIN export_images USING (image_id) WHERE link_to IS NULL""")
+    con.execute("""
+        CREATE OR REPLACE TEMP TABLE export_status AS
+        SELECT st.annotation_id, st.ignore3D, st.reasons, s.method, s.quality, s.candidate_id
+        FROM annotation_status st LEFT JOIN selected s USING (annotation_id)
+        WHERE st.image_id IN (SELECT image_id FROM export_images)""")
     con.execute("""
         CREATE OR REPLACE TEMP TABLE export_categories AS
         SELECT category_id, CAST(row_number() OVER (ORDER BY category_id) AS BIGINT) AS int_id FROM (
@@ -101,60 +114,79 @@ ORDER BY e.int_id
 """
 
 ANNOTATIONS_SQL = """
-SELECT a.annotation_id, CAST(row_number() OVER (ORDER BY a.annotation_id) AS BIGINT) AS ann_int_id,
-       e.int_id AS image_int_id, i.width, i.height, c.int_id AS category_int_id, a.category_id,
-       a.bbox_xyxy, a.iscrowd, a.mask_rle, a.source,
-       st.ignore3D, st.reasons, s.method, s.quality, s.candidate_id,
+SELECT x.annotation_id, x.ann_int_id, e.int_id AS image_int_id, i.width, i.height, c.int_id AS category_int_id,
+       a.category_id, a.bbox_xyxy, a.iscrowd, a.mask_rle, a.source,
+       st.ignore3D, st.reasons, st.method, st.quality, st.candidate_id,
        cand.generator, cand.center_cam, cand.dimensions, cand.R_cam, cand.occlusion_ratio, cand.n_points,
        g.K_px AS K_work, g.working_width
-FROM annotations a
-JOIN export_image_ids e USING (image_id)
-JOIN images i USING (image_id)
-JOIN export_categories c USING (category_id)
-LEFT JOIN geometry g USING (image_id)
-LEFT JOIN annotation_status st USING (annotation_id)
-LEFT JOIN selected s USING (annotation_id)
-LEFT JOIN candidates_rotated cand ON cand.candidate_id = s.candidate_id
-WHERE a.link_to IS NULL
-ORDER BY a.annotation_id
+FROM export_ann x
+JOIN annotations a USING (annotation_id)
+JOIN export_image_ids e ON e.image_id = x.image_id
+JOIN images i ON i.image_id = x.image_id
+JOIN export_categories c ON c.category_id = x.category_id
+LEFT JOIN geometry g ON g.image_id = x.image_id
+LEFT JOIN export_status st USING (annotation_id)
+LEFT JOIN candidates_rotated cand ON cand.candidate_id = st.candidate_id
+WHERE x.ann_int_id BETWEEN {lo} AND {hi}
+ORDER BY x.ann_int_id
 """
 
 
 # The ingested ground truth (Omni3D sources, synth) in the same layout and id space as the export, so
 # `datagen eval predictions` can score the pipeline's own boxes: `--format gt`.
 GT_ANNOTATIONS_SQL = """
-SELECT a.annotation_id, CAST(row_number() OVER (ORDER BY a.annotation_id) AS BIGINT) AS ann_int_id,
-       e.int_id AS image_int_id, i.width, i.height, c.int_id AS category_int_id, a.category_id,
-       a.bbox_xyxy, a.iscrowd, o.mask_rle, a.source,
+SELECT x.annotation_id, x.ann_int_id, e.int_id AS image_int_id, i.width, i.height, c.int_id AS category_int_id,
+       a.category_id, a.bbox_xyxy, a.iscrowd, o.mask_rle, a.source,
        CASE WHEN o.gt_box3d IS NULL OR NOT o.gt_box3d.valid3D THEN 1 ELSE 0 END AS ignore3D,
        CASE WHEN o.gt_box3d IS NULL THEN ['no_ground_truth'] ELSE []::VARCHAR[] END AS reasons,
        'gt' AS method, NULL AS quality, CASE WHEN o.gt_box3d IS NOT NULL THEN 'gt' END AS candidate_id,
        'ground_truth' AS generator, o.gt_box3d.center_cam AS center_cam, o.gt_box3d.dimensions AS dimensions,
        o.gt_box3d.R_cam AS R_cam, 1.0 - coalesce(o.gt_box3d.visibility, 1.0) AS occlusion_ratio,
        p.n_points, g.K_px AS K_work, g.working_width
-FROM annotations a
-JOIN export_image_ids e USING (image_id)
-JOIN images i USING (image_id)
-JOIN export_categories c USING (category_id)
+FROM export_ann x
+JOIN annotations a USING (annotation_id)
+JOIN export_image_ids e ON e.image_id = x.image_id
+JOIN images i ON i.image_id = x.image_id
+JOIN export_categories c ON c.category_id = x.category_id
 LEFT JOIN objects o USING (annotation_id)
-LEFT JOIN geometry g USING (image_id)
+LEFT JOIN geometry g ON g.image_id = x.image_id
 LEFT JOIN object_points p USING (annotation_id)
-WHERE a.link_to IS NULL
-ORDER BY a.annotation_id
+WHERE x.ann_int_id BETWEEN {lo} AND {hi}
+ORDER BY x.ann_int_id
 """
+
+# Rows per annotation query: each chunk's sort holds only its own rows.
+ANN_CHUNK = 250_000
 
 
 def original_K(row: dict[str, Any]) -> np.ndarray:
     """K of the original image: the geometry stage's (the dataset's, EXIF or default) scaled back to the
     original resolution; the default when the image has no geometry row."""
-    if row.get("K_work") is not None:
-        s = row["working_width"] / row["width"]
-        return scale_intrinsics(np.asarray(row["K_work"]), 1.0 / s, 1.0 / s)
-    return default_intrinsics(row["width"], row["height"])
+    return original_Ks([row.get("K_work")], [row.get("working_width")], [row["width"]], [row["height"]])[0]
+
+
+def original_Ks(K_work: list, working_width: list, width: list, height: list) -> np.ndarray:
+    """Batch of :func:`original_K`: lists of length B -> (B, 3, 3)."""
+    w = np.asarray(width, dtype=np.float64)
+    h = np.asarray(height, dtype=np.float64)
+    out = default_intrinsics(1, 1)[None].repeat(len(w), 0)
+    f = np.maximum(w, h)
+    out[:, 0, 0], out[:, 1, 1], out[:, 0, 2], out[:, 1, 2] = f, f, (w - 1) / 2, (h - 1) / 2
+    have = np.array([k is not None for k in K_work], dtype=bool)
+    if have.any():
+        Kw = np.asarray([K_work[i] for i in np.flatnonzero(have)], dtype=np.float64)
+        s = np.asarray([working_width[i] for i in np.flatnonzero(have)], dtype=np.float64) / w[have]
+        out[have] = scale_intrinsics(Kw, 1.0 / s, 1.0 / s)
+    return out
 
 
 def _batches(con, sql: str) -> Iterator[pa.RecordBatch]:
-    yield from con.sql(sql).to_arrow_reader(BATCH)
+    if "{lo}" not in sql:
+        yield from con.sql(sql).to_arrow_reader(BATCH)
+        return
+    (n,) = con.execute("SELECT count(*) FROM export_ann").fetchall()[0]
+    for lo in range(1, n + 1, ANN_CHUNK):
+        yield from con.sql(sql.format(lo=lo, hi=lo + ANN_CHUNK - 1)).to_arrow_reader(BATCH)
 
 
 def _rle_area(rle: str | None, h: int, w: int) -> int:
@@ -166,23 +198,25 @@ def _rle_area(rle: str | None, h: int, w: int) -> int:
 
 
 def annotation_records(batch: pa.RecordBatch) -> Iterator[dict[str, Any]]:
-    """Omni3D annotation dicts for one batch; projection is vectorised over the batch."""
+    """Omni3D annotation dicts for one batch; projection, corners and K are computed for the whole batch."""
     rows = batch.to_pylist()
-    has_box = np.array([r["candidate_id"] is not None and r["center_cam"] is not None for r in rows], dtype=bool)
-    proj = None
-    if has_box.any():
-        idx = np.flatnonzero(has_box)
+    has_box = [r["candidate_id"] is not None and r["center_cam"] is not None and not r["iscrowd"] for r in rows]
+    idx = [i for i, h in enumerate(has_box) if h]
+    proj: dict[int, tuple] = {}
+    if idx:
         center = np.array([rows[i]["center_cam"] for i in idx], dtype=np.float64)
         dims = np.array([rows[i]["dimensions"] for i in idx], dtype=np.float64)
         R = np.array([rows[i]["R_cam"] for i in idx], dtype=np.float64)
-        K = np.stack([original_K({"K_work": rows[i]["K_work"],
-                                  "working_width": rows[i]["working_width"], "width": rows[i]["width"],
-                                  "height": rows[i]["height"]}) for i in idx])
+        K = original_Ks([rows[i]["K_work"] for i in idx], [rows[i]["working_width"] for i in idx],
+                        [rows[i]["width"] for i in idx], [rows[i]["height"] for i in idx])
         sizes = np.array([[rows[i]["width"], rows[i]["height"]] for i in idx], dtype=np.float64)
         p = project_boxes(center, dims, R, K, sizes)
-        corners = box_corners(center, dims, R)
-        proj = {int(i): (p.unclipped_xyxy[k], p.clipped_xyxy[k], bool(p.behind_camera[k]),
-                         float(p.outside_fraction[k]), corners[k]) for k, i in enumerate(idx)}
+        # Lists built once per batch: numpy -> Python conversion per row is what made export slow.
+        unclipped = np.nan_to_num(p.unclipped_xyxy, nan=-1.0).tolist()
+        clipped = np.nan_to_num(p.clipped_xyxy, nan=-1.0).tolist()
+        corners = np.round(box_corners(center, dims, R), 6).tolist()
+        behind, outside = p.behind_camera.tolist(), p.outside_fraction.tolist()
+        proj = {i: (unclipped[k], clipped[k], behind[k], outside[k], corners[k]) for k, i in enumerate(idx)}
     for n, r in enumerate(rows):
         reasons = list(r["reasons"] or [])
         ignore = bool(r["ignore3D"]) if r["ignore3D"] is not None else True
@@ -192,22 +226,19 @@ def annotation_records(batch: pa.RecordBatch) -> Iterator[dict[str, Any]]:
             reasons = reasons or ["not_lifted"]
         rec: dict[str, Any] = {
             "id": r["ann_int_id"], "image_id": r["image_int_id"], "category_id": r["category_int_id"],
-            "category_name": r["category_id"], "bbox2D_tight": [float(v) for v in r["bbox_xyxy"]],
+            "category_name": r["category_id"], "bbox2D_tight": r["bbox_xyxy"],
             "segmentation_pts": _rle_area(r["mask_rle"], r["height"], r["width"]),
             "lidar_pts": int(r["n_points"]) if r["n_points"] is not None else -1, "depth_error": -1,
             "human_quality": r["quality"] if r["method"] == "human" else None,
             "source_model": r["generator"], "datagen_id": r["annotation_id"], "source": r["source"],
         }
-        if n in (proj or {}) and not r["iscrowd"]:
+        if n in proj:
             unclipped, clipped, behind, outside, corners = proj[n]
             rec.update({
-                "center_cam": [float(v) for v in r["center_cam"]], "dimensions": [float(v) for v in r["dimensions"]],
-                "R_cam": [[float(v) for v in row] for row in r["R_cam"]],
-                "bbox3D_cam": np.round(corners, 6).tolist(),
-                "bbox2D_proj": [float(v) for v in np.nan_to_num(unclipped, nan=-1.0)],
-                "bbox2D_trunc": [float(v) for v in np.nan_to_num(clipped, nan=-1.0)],
+                "center_cam": r["center_cam"], "dimensions": r["dimensions"], "R_cam": r["R_cam"],
+                "bbox3D_cam": corners, "bbox2D_proj": unclipped, "bbox2D_trunc": clipped,
                 "behind_camera": behind, "truncation": outside,
-                "visibility": float(1.0 - r["occlusion_ratio"]) if r["occlusion_ratio"] is not None else -1.0,
+                "visibility": 1.0 - r["occlusion_ratio"] if r["occlusion_ratio"] is not None else -1.0,
             })
         else:
             ignore = True
@@ -232,7 +263,8 @@ class _JsonArrayWriter:
         self.first = True
 
     def write(self, obj: Any) -> None:
-        self.fh.write(("" if self.first else ",\n") + json.dumps(obj, separators=(",", ":")))
+        # orjson: the per-row JSON encoding dominated the export with the standard library.
+        self.fh.write(("" if self.first else ",\n") + orjson.dumps(obj).decode())
         self.first = False
 
 
@@ -247,6 +279,9 @@ def export_split(ws: Workspace, split: str, out_dir: Path, fmt: str = "omni3d", 
     report = ExportReport(split, out_dir)
     con = ws.connect()
     try:
+        # Bounded memory: the joins and sorts over millions of rows spill to the workspace's tmp folder.
+        con.execute(f"SET memory_limit = '{MEMORY_LIMIT}'")
+        con.execute(f"SET temp_directory = '{ws.tmp_dir / 'duckdb'}'")
         con.execute("SET preserve_insertion_order = true")
         _prepare(con, split)
         # val/test: categories with too few sampled images are flagged, and the evaluator skips them.
@@ -266,11 +301,13 @@ def export_split(ws: Workspace, split: str, out_dir: Path, fmt: str = "omni3d", 
             fh.write(json.dumps(categories) + ',\n"images":[\n')
             w = _JsonArrayWriter(fh)
             for batch in _batches(con, IMAGES_SQL):
-                for r in batch.to_pylist():
-                    K = original_K(r)
+                rows = batch.to_pylist()
+                Ks = original_Ks([r["K_work"] for r in rows], [r["working_width"] for r in rows],
+                                 [r["width"] for r in rows], [r["height"] for r in rows]).tolist()
+                for r, K in zip(rows, Ks, strict=True):
                     w.write({"id": r["int_id"], "dataset_id": DATASET_IDS.get(r["source"], -1),
                              "dataset_name": r["source"], "file_path": _image_path(r, out_dir,
-                             copy_images), "width": r["width"], "height": r["height"], "K": K.tolist(),
+                             copy_images), "width": r["width"], "height": r["height"], "K": K,
                              "src_90_rotate": 0, "src_flagged": False, "datagen_id": r["image_id"]})
                     report.images += 1
                     if depth and r["depth_artifact"]:
