@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from datagen.geometry import clip_boxes_xyxy, project_boxes
+from schemas.omni3d import omni3d_ignore_mask
 
 __all__ = [
     "GroundTruth",
@@ -80,26 +81,6 @@ def _flag(x: Any, default: bool) -> bool:
     return bool(x)
 
 
-def omni3d_ignore_mask(
-    behind_camera: np.ndarray,
-    valid3d: np.ndarray,
-    dims: np.ndarray,
-    lidar_pts: np.ndarray,
-    segmentation_pts: np.ndarray,
-    depth_error: np.ndarray,
-) -> np.ndarray:
-    """Omni3D's ignore rules over N annotations (see :func:`omni3d_is_ignore`).
-
-    behind_camera, valid3d (N,) bool; dims (N, 3) (W, H, L) m, NaN where missing; lidar_pts,
-    segmentation_pts, depth_error (N,) float, -1 (or NaN) where unknown. Returns (N,) bool.
-    """
-    dims = np.asarray(dims, dtype=np.float64)
-    bad_dims = ~np.all(dims > 0, axis=-1)  # NaN compares False: missing dimensions ignore too
-    # Counts of -1 mean "not measured"; only an explicit 0 says the object has no support.
-    no_support = (np.asarray(lidar_pts) == 0) | (np.asarray(segmentation_pts) == 0)
-    return np.asarray(behind_camera) | ~np.asarray(valid3d) | bad_dims | no_support | (np.asarray(depth_error) > 0.5)
-
-
 def omni3d_is_ignore(ann: Mapping[str, Any]) -> bool:
     """Omni3D's evaluation-relevant ``is_ignore`` rules for one annotation.
 
@@ -110,6 +91,7 @@ def omni3d_is_ignore(ann: Mapping[str, Any]) -> bool:
     they select training data, not evaluation ground truth.
     """
     d = _vec(ann.get("dimensions"), 3)
+    # The rules themselves live in schemas.omni3d (shared with the exporter).
     return bool(
         omni3d_ignore_mask(
             np.array([_flag(ann.get("behind_camera"), False)]),
