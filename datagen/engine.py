@@ -258,12 +258,15 @@ def execute_shard(ws_root: str, stage_name: str, shard: int, overrides: list[str
     config = ws.config(overrides)
     t0 = time.perf_counter()
     try:
-        stage = _WORKER_STAGES.get(stage_name)
+        # One set-up stage per (stage, workspace, config) and process: a worker keeps its loaded model
+        # across shards, and an in-process run on another workspace or config gets its own instance.
+        cache_key = f"{stage_name}|{ws.root}|{_h(config.to_dict())}"
+        stage = _WORKER_STAGES.get(cache_key)
         if stage is None:
             stage = get_stage(stage_name)()  # type: ignore[assignment]
             stage.ws = ws
             stage.setup(config)
-            _WORKER_STAGES[stage_name] = stage
+            _WORKER_STAGES[cache_key] = stage
         inputs = {t: ws.read_shard(t, shard) for t in stage.inputs}
         out_rows: dict[type[Row], list[Row]] = {m: [] for m in stage.outputs}
         errors: list[ErrorRow] = []

@@ -5,7 +5,8 @@ For every liftable object (view ``objects``: canonical, non-crowd annotations) o
 cleaned object points and 256 anchors, and run each configured generator. Points go to one
 artifact per image (read again by translate/rotate); each generator's box is a ``candidates_raw`` row.
 
-Generators available on the CPU: ``ransac_pca`` (the paper's geometric fitter) and
+Generators available on the CPU: ``ransac_pca`` (the paper's geometric fitter), ``prior_fit``
+(partly seen objects extended to their category's size prior; ``stages.prior_fit``) and
 ``tight_pca_baseline`` (evaluation-only reference: never selected or exported, not counted in
 the five candidates). Model generators (SAM-3D, 3D-MOOD, DetAny3D, LabelAny3D) need GPU
 checkpoints and are not implemented here.
@@ -37,6 +38,7 @@ from datagen.lifting import (
     fit_ransac_pca,
     fit_tight_pca_baseline,
 )
+from datagen.lifting.prior_fit_config import PriorFitConfig
 from datagen.store import Workspace, safe_name
 from schemas import ObjectPointsRow, RawCandidateRow
 
@@ -46,11 +48,13 @@ EVALUATION_ONLY = frozenset({"tight_pca_baseline"})
 class CandidatesConfig(BaseModel):
     """Candidate generators run per object, and their parameters."""
 
-    generators: list[str] = Field(["ransac_pca", "tight_pca_baseline"],
+    generators: list[str] = Field(["ransac_pca", "prior_fit", "tight_pca_baseline"],
                                   description="generators to run; tight_pca_baseline is evaluation-only")
     points: ObjectPointsConfig = Field(default_factory=ObjectPointsConfig, description="object point extraction")
     ransac_pca: RansacPcaConfig = Field(default_factory=RansacPcaConfig, description="RANSAC-PCA fitter")
     tight_pca_baseline: BaselineConfig = Field(default_factory=BaselineConfig, description="baseline fitter")
+    prior_fit: PriorFitConfig = Field(default_factory=PriorFitConfig,
+                                      description="prior_fit: partly seen objects extended to their size prior")
 
 
 register_section("candidates", CandidatesConfig)
@@ -90,10 +94,15 @@ def _gen_baseline(item: ObjectItem, pts: ObjectPoints, cfg: CandidatesConfig, rn
 
 
 GENERATORS: dict[str, Generator] = {"ransac_pca": _gen_ransac, "tight_pca_baseline": _gen_baseline}
+# Per-worker preparation of a generator (load its model, or the size priors prior_fit needs).
+GENERATOR_SETUP: dict[str, Callable[[Workspace, Config], None]] = {}
 
 
-def register_generator(name: str, fn: Generator) -> None:
+def register_generator(name: str, fn: Generator, setup: Callable[[Workspace, Config], None] | None = None) -> None:
+    """Add a generator; ``fn`` returns a FitResult, or None when it has nothing for the object."""
     GENERATORS[name] = fn
+    if setup is not None:
+        GENERATOR_SETUP[name] = setup
 
 
 def mask_at(rle: str, height: int, width: int, out_w: int, out_h: int) -> np.ndarray:
@@ -158,6 +167,9 @@ class CandidatesStage(ShardStage):
                 f"not implemented: candidate generators {unknown} (model generators need GPU checkpoints); "
                 f"available on this machine: {sorted(GENERATORS)}"
             )
+        for g in cfg.generators:
+            if g in GENERATOR_SETUP:
+                GENERATOR_SETUP[g](self.ws, config)
 
     def items(self, inputs, config):
         images = {r["image_id"]: r for r in inputs["images"].to_pylist()}
@@ -205,7 +217,8 @@ class CandidatesStage(ShardStage):
         out = []
         for g in cfg.generators:
             fit = GENERATORS[g](item, pts, cfg, rng_for(config.workspace.seed, f"{aid}|{g}"))
-            out.append(fit_to_row(fit, obj, g, pts))
+            if fit is not None:
+                out.append(fit_to_row(fit, obj, g, pts))
         return out
 
 

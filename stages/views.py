@@ -4,6 +4,8 @@
 - ``selected``: the one selection per annotation the export uses (human > vlm > policy).
 - ``annotation_status``: per liftable object, its candidates, survivors of the filters, and the
   derived ``ignore3D`` with reasons (no surviving candidate, or a selection rated unacceptable).
+  Every aggregate is grouped by annotation_id, so a filter on annotation_id (the exporter reads it
+  in id ranges) reaches every table scan and memory stays bounded.
 """
 
 from __future__ import annotations
@@ -28,13 +30,14 @@ SELECT * EXCLUDE (rk) FROM (
 register_view("annotation_status", f"""
 WITH c AS (SELECT candidate_id, annotation_id FROM candidates_rotated
            WHERE NOT list_contains({_EVAL_ONLY}, generator)),
-f AS (SELECT candidate_id, bool_and(passed) AS ok, list(DISTINCT filter) FILTER (WHERE NOT passed) AS failed
-      FROM filter_results WHERE candidate_id IS NOT NULL GROUP BY candidate_id),
+f AS (SELECT annotation_id, candidate_id, bool_and(passed) AS ok,
+             list(DISTINCT filter) FILTER (WHERE NOT passed) AS failed
+      FROM filter_results WHERE candidate_id IS NOT NULL GROUP BY annotation_id, candidate_id),
 per_ann AS (
   SELECT o.annotation_id, o.image_id, o.category_id, count(c.candidate_id) AS n_candidates,
          count(c.candidate_id) FILTER (WHERE coalesce(f.ok, true)) AS n_surviving,
          list_distinct(flatten(list(coalesce(f.failed, []::VARCHAR[])))) AS failed_filters
-  FROM objects o LEFT JOIN c USING (annotation_id) LEFT JOIN f USING (candidate_id)
+  FROM objects o LEFT JOIN c USING (annotation_id) LEFT JOIN f USING (annotation_id, candidate_id)
   GROUP BY o.annotation_id, o.image_id, o.category_id)
 SELECT p.annotation_id, p.image_id, p.category_id, p.n_candidates, p.n_surviving,
        s.candidate_id AS selected_candidate_id, s.method AS selection_method, s.quality,

@@ -184,8 +184,8 @@ def test_bad_rows_are_reported_and_skipped(tmp_path: Path) -> None:
     # the good rows landed
     anns = {a["annotation_id"]: a for a in ws.read("annotations").to_pylist()}
     assert set(anns) == {"coco:10", "coco:13", "coco:19"}
-    assert anns["coco:13"]["bbox_xyxy"] == [0.0, 2.0, 64.0, 12.0]  # within 1 px slack: clipped
-    assert anns["coco:19"]["bbox_xyxy"] == [2.0, 2.0, 12.0, 12.0]  # first of the duplicates
+    assert anns["coco:13"]["bbox_xyxy"] == [-0.5, 1.5, 63.5, 11.5]  # within 1 px slack: clipped (then -0.5)
+    assert anns["coco:19"]["bbox_xyxy"] == [1.5, 1.5, 11.5, 11.5]  # first of the duplicates
     assert [r["image_id"] for r in ws.read("images").to_pylist()] == ["coco:1"]
 
     # errors are committed to the errors table as one part named after the batch

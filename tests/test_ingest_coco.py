@@ -74,7 +74,8 @@ def test_coco_rows_and_masks(coco_setup) -> None:
     anns = by(rows(ws, "annotations"), "annotation_id")
     assert set(anns) == {f"coco:{i}" for i in range(101, 106)}
     a = anns["coco:101"]
-    assert a["bbox_xyxy"] == [4.0, 6.0, 24.0, 36.0]
+    # COCO [x, y, w, h] in pixel-corner coordinates -> XYXY with pixel centres at integers (-0.5)
+    assert a["bbox_xyxy"] == [3.5, 5.5, 23.5, 35.5]
     assert (a["image_id"], a["category_id"], a["source_annotation_id"], a["iscrowd"]) == (
         "coco:1",
         "person",
@@ -193,7 +194,7 @@ def test_box_only_source_and_shards(tmp_path: Path) -> None:
     anns = by(rows(ws, "annotations"), "annotation_id")
     o = [a for k, a in anns.items() if k.startswith("objects365:")]
     assert all(a["mask_rle"] is None for a in o)
-    assert anns["objects365:2"]["bbox_xyxy"] == [2.5, 3.0, 7.5, 7.0] and anns["objects365:2"]["area"] == 20.0
+    assert anns["objects365:2"]["bbox_xyxy"] == [2.0, 2.5, 7.0, 6.5] and anns["objects365:2"]["area"] == 20.0
     assert anns["objects365:1"]["category_id"] == "person"  # "Person" joins COCO's "person"
     assert anns["objects365:1"]["shard"] == 2 and anns["objects365:3"]["shard"] == 2
     assert {a["category_id"] for a in o} == {"person", "sneakers"}

@@ -67,7 +67,7 @@ def test_export_loads_under_omni3d_rules(workspaces, tmp_path):
         if a["valid3D"]:
             n_valid += 1
             assert not omni3d_is_ignore(a, heights[a["image_id"]]), a
-            assert status[a["datagen_id"]]["ignore3D"] == 0 and a["source_model"] == "ransac_pca"
+            assert status[a["datagen_id"]]["ignore3D"] == 0 and a["source_model"] in ("ransac_pca", "prior_fit")
         else:
             assert a["ignore3D"] == 1 and a["ignore_reasons"], a
     assert n_valid > 0 and rep.valid == n_valid
@@ -143,7 +143,8 @@ def test_stats_table_and_html(workspaces, tmp_path):
     assert {r["split"] for r in st["dataset"] if r["split"]} >= {"val", "test", "train_synthetic"}
     assert sum(h["boxes"] for h in st["depth_histogram"]) == total["valid_3d"]
     gens = {g["generator"]: g for g in st["generators"]}
-    assert gens["ransac_pca"]["selected_share"] == 1.0 and gens["tight_pca_baseline"]["selected"] == 0
+    assert gens["ransac_pca"]["selected"] > 0 and gens["tight_pca_baseline"]["selected"] == 0
+    assert sum(g["selected_share"] or 0 for g in gens.values()) == pytest.approx(1.0)
     assert {f["filter"] for f in st["filters"]} >= {"edge_contact", "projection_ratio", "size_absolute"}
     write_html(st, tmp_path / "r.html")
     html = (tmp_path / "r.html").read_text()

@@ -77,7 +77,8 @@ def test_layout_and_summary(dense: Path) -> None:
     assert len(o3["annotations"]) >= N_SCENES * 2
     for a3, ac in zip(o3["annotations"], coco["annotations"], strict=True):
         x0, y0, x1, y1 = a3["bbox2D_tight"]
-        assert ac["bbox"] == pytest.approx([x0, y0, x1 - x0, y1 - y0], abs=1e-5)
+        # COCO pixel-corner coordinates: our centre-convention box shifted by +0.5
+        assert ac["bbox"] == pytest.approx([x0 + 0.5, y0 + 0.5, x1 - x0, y1 - y0], abs=1e-5)
         assert a3["image_id"] == ac["image_id"] and a3["category_id"] == ac["category_id"]
         assert a3["segmentation"] == ac["segmentation"]
         assert a3["valid3D"] is True and a3["behind_camera"] is False and a3["depth_error"] == -1

@@ -42,7 +42,7 @@ SPLITS = ("train_human", "train_synthetic", "val", "test", "all")
 # Omni3D's dataset_id is an integer; ours is the source's position in the Source enum (stable).
 DATASET_IDS = {s.value: i for i, s in enumerate(Source)}
 BATCH = 50_000
-MEMORY_LIMIT = "1GB"
+MEMORY_LIMIT = "2500MB"
 UNKNOWN3 = [-1.0, -1.0, -1.0]
 
 
@@ -88,17 +88,12 @@ def _prepare(con, split: str) -> None:
     con.execute("""
         CREATE OR REPLACE TEMP TABLE export_image_ids AS
         SELECT image_id, CAST(row_number() OVER (ORDER BY image_id) AS BIGINT) AS int_id FROM export_images""")
-    # Narrow tables first (ids, status, selection); the wide rows are then read chunk by chunk.
+    # A narrow id table first; the wide rows (and the status views) are then read in id ranges.
     con.execute("""
         CREATE OR REPLACE TEMP TABLE export_ann AS
         SELECT annotation_id, image_id, category_id,
                CAST(row_number() OVER (ORDER BY annotation_id) AS BIGINT) AS ann_int_id
         FROM annotations JOIN export_images USING (image_id) WHERE link_to IS NULL""")
-    con.execute("""
-        CREATE OR REPLACE TEMP TABLE export_status AS
-        SELECT st.annotation_id, st.ignore3D, st.reasons, s.method, s.quality, s.candidate_id
-        FROM annotation_status st LEFT JOIN selected s USING (annotation_id)
-        WHERE st.image_id IN (SELECT image_id FROM export_images)""")
     con.execute("""
         CREATE OR REPLACE TEMP TABLE export_categories AS
         SELECT category_id, CAST(row_number() OVER (ORDER BY category_id) AS BIGINT) AS int_id FROM (
@@ -125,7 +120,9 @@ JOIN export_image_ids e ON e.image_id = x.image_id
 JOIN images i ON i.image_id = x.image_id
 JOIN export_categories c ON c.category_id = x.category_id
 LEFT JOIN geometry g ON g.image_id = x.image_id
-LEFT JOIN export_status st USING (annotation_id)
+LEFT JOIN (SELECT s.annotation_id, s.ignore3D, s.reasons, sel.method, sel.quality, sel.candidate_id
+           FROM annotation_status s LEFT JOIN selected sel USING (annotation_id)
+           WHERE s.annotation_id BETWEEN {lo_id} AND {hi_id}) st USING (annotation_id)
 LEFT JOIN candidates_rotated cand ON cand.candidate_id = st.candidate_id
 WHERE x.ann_int_id BETWEEN {lo} AND {hi}
 ORDER BY x.ann_int_id
@@ -186,7 +183,17 @@ def _batches(con, sql: str) -> Iterator[pa.RecordBatch]:
         return
     (n,) = con.execute("SELECT count(*) FROM export_ann").fetchall()[0]
     for lo in range(1, n + 1, ANN_CHUNK):
-        yield from con.sql(sql.format(lo=lo, hi=lo + ANN_CHUNK - 1)).to_arrow_reader(BATCH)
+        hi = min(lo + ANN_CHUNK - 1, n)
+        # ann_int_id follows the sorted annotation ids, so a chunk is also an id range: that filter
+        # reaches the scans inside the status views (grouped by annotation_id).
+        lo_id, hi_id = (con.execute("SELECT annotation_id FROM export_ann WHERE ann_int_id = ?", [k]).fetchall()[0][0]
+                        for k in (lo, hi))
+        q = sql.format(lo=lo, hi=hi, lo_id=_sql_literal(lo_id), hi_id=_sql_literal(hi_id))
+        yield from con.sql(q).to_arrow_reader(BATCH)
+
+
+def _sql_literal(s: str) -> str:
+    return "'" + s.replace("'", "''") + "'"
 
 
 def _rle_area(rle: str | None, h: int, w: int) -> int:
@@ -282,7 +289,7 @@ def export_split(ws: Workspace, split: str, out_dir: Path, fmt: str = "omni3d", 
         # Bounded memory: the joins and sorts over millions of rows spill to the workspace's tmp folder.
         con.execute(f"SET memory_limit = '{MEMORY_LIMIT}'")
         con.execute(f"SET temp_directory = '{ws.tmp_dir / 'duckdb'}'")
-        con.execute("SET preserve_insertion_order = true")
+        con.execute("SET preserve_insertion_order = false")  # every query that needs an order says ORDER BY
         _prepare(con, split)
         # val/test: categories with too few sampled images are flagged, and the evaluator skips them.
         categories = [{"id": int(i), "name": c, "rare_category": bool(rare)} for c, i, rare in con.execute(

@@ -247,6 +247,10 @@ class AnnotationBuffer:
             self.txn.error(ids[i], kind, f"{what} {why}")
         keep = ~bad
         xyxy = np.stack([cx1, cy1, cx2, cy2], axis=1)[keep]
+        if self.xywh:
+            # COCO [x, y, w, h] is in pixel-corner coordinates (pixel i spans [i, i + 1)); ours put pixel
+            # centres at integers (ARCHITECTURE.md), so the box moves by half a pixel.
+            xyxy -= 0.5
         nan = math.nan
         areas = np.asarray([a if _is_number(a) else nan for a in areas_in], dtype=np.float64)[keep]
         box_area = (xyxy[:, 2] - xyxy[:, 0]) * (xyxy[:, 3] - xyxy[:, 1])

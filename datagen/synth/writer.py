@@ -233,7 +233,9 @@ def write_dataset(
 
 
 def _coco_ann(ann_id: int, image_id: int, category_id: int, t: ObjectTruth) -> dict:
-    x0, y0, x1, y1 = t.bbox2D_tight
+    # COCO boxes use pixel-corner coordinates (pixel i spans [i, i + 1)); ours put pixel centres at
+    # integers, so the COCO box is ours shifted by +0.5 (ingest shifts it back).
+    x0, y0, x1, y1 = (v + 0.5 for v in t.bbox2D_tight)
     return {
         "id": ann_id, "image_id": image_id, "category_id": category_id,
         "bbox": [x0, y0, x1 - x0, y1 - y0], "area": t.segmentation_pts, "iscrowd": 0,

@@ -1,0 +1,461 @@
+"""Generator ``prior_fit``: the visible part's box extended to the category's size prior.
+
+For objects whose points cover only part of them (far, occluded, truncated, one face seen) the
+points bound the box only from inside. This generator keeps what the points show (yaw and the
+visible extent) and chooses the hidden extent among placements that the camera rays allow, in
+the spirit of OVM3D-Det's ray-tracing loss.
+
+Frames: inputs are in the camera frame (x right, y down, z forward, m). The fit works in the
+gravity-aligned frame of :func:`datagen.geometry.gravity_aligned_frame` (y = gravity, down; the
+camera at the origin) turned by the footprint yaw theta about y, the "box frame" (u, y, v) with
+u = x cos theta + z sin theta and v = -x sin theta + z cos theta. An upright box there is the
+axis-aligned interval [lo, hi] (3,) over (u, y, v).
+
+1. Yaw: the rectangle fit of :func:`datagen.lifting.ransac_pca.rectangle_fit_scores` on a grid
+   over [0, 90 deg); the ``n_yaws`` best distinct modes (refined locally) are all kept.
+2. Visible extent: the [q, 1 - q] quantiles of the points along u, y, v.
+3. Options per axis: the visible interval, and every target size (each prior axis's geometric
+   mean size times ``size_factors``; the prior is on sorted axes, so any of them may be any box
+   axis) that exceeds it, placed at ``n_offsets`` positions from "all the extension on the low
+   side" to "all on the high side". Height: bottom at the visible bottom or on the floor plane,
+   the top kept or extended upwards (truncated at the image top), never below the floor.
+4. Every placement (the product of the options, for each yaw) is scored; lower is better:
+   - rays (OVM3D-Det): each object point should be where its camera ray enters the box,
+     residual |t_enter - range| (or the point's distance to the box when its ray misses it),
+     over the tolerance, capped at ``residual_cap``, averaged;
+   - free space: depth-map pixels around the 2D box whose ray enters the box but whose measured
+     range lies beyond the entry (we see through the box), per object pixel;
+   - 2D: the gaps the image-clipped projection leaves inside the 2D box (it must cover it), and
+     its overshoot past the 2D box times (1 - occlusion ratio) (the box is modal: an occluded
+     object's projection may pass it);
+   - prior: squared log distance of the sorted dimensions to the prior ranges, plus a weak pull
+     towards the ranges' geometric means (so that an unseen extent takes the prior's size).
+   A coarse pass on a subsample of points and pixels ranks every placement; the best
+   ``n_rescore`` are rescored on all of them.
+
+The result is canonicalized (W <= L, yaw in [0, pi)).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from datagen.geometry.gravity import gravity_aligned_frame
+from datagen.lifting.object_points import ObjectPoints
+from datagen.lifting.prior_fit_config import PriorFitConfig
+from datagen.lifting.ransac_pca import FitResult, footprint_box, rectangle_fit_scores
+
+__all__ = ["PriorFitConfig", "fit_prior_box", "placement_losses", "prior_ranges", "ray_box_entry"]
+
+_AXES = ("shortest", "middle", "longest")
+
+
+def prior_ranges(prior: Mapping[str, Any] | Any) -> tuple[np.ndarray, np.ndarray]:
+    """(min (3,), max (3,)) m of a size prior over its sorted axes (shortest, middle, longest).
+
+    ``prior`` is a mapping or an object with ``shortest_min`` ... ``longest_max`` (a
+    ``size_priors`` row as a dict, or a SizePriorRow).
+    """
+    get = prior.get if isinstance(prior, Mapping) else (lambda k: getattr(prior, k, None))
+    vals = [[get(f"{a}_{b}") for a in _AXES] for b in ("min", "max")]
+    if any(v is None for row in vals for v in row):
+        raise ValueError("size prior lacks one of shortest/middle/longest _min/_max")
+    mn, mx = (np.asarray(v, dtype=np.float64) for v in vals)
+    if np.any(mn <= 0) or np.any(mx < mn):
+        raise ValueError(f"size prior ranges not positive and ordered: min {mn}, max {mx}")
+    return mn, mx
+
+
+def _to_box_frame(X: np.ndarray, theta: float) -> np.ndarray:
+    """Gravity-aligned (x, y, z) (..., 3) -> box frame (u, y, v) (..., 3) for yaw theta rad."""
+    c, s = np.cos(theta), np.sin(theta)
+    return np.stack([X[..., 0] * c + X[..., 2] * s, X[..., 1], -X[..., 0] * s + X[..., 2] * c], -1)
+
+
+def ray_box_entry(lo: np.ndarray, hi: np.ndarray, inv_d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Slab test of rays from the origin against axis-aligned boxes.
+
+    lo, hi (M, 1, 3) box bounds, inv_d (1, N, 3) reciprocal ray directions (unit rays, so t is a
+    range in m). Returns (t_enter, t_exit) (M, N); the ray hits the box where t_enter <= t_exit
+    and t_exit > 0 (t_enter < 0: the origin is inside).
+    """
+    t0 = lo * inv_d
+    t1 = hi * inv_d
+    return np.minimum(t0, t1).max(-1), np.maximum(t0, t1).min(-1)
+
+
+def _safe_inv(d: np.ndarray) -> np.ndarray:
+    # A direction component of exactly 0 would give 0 * inf = NaN in the slab test.
+    return 1.0 / np.where(np.abs(d) < 1e-12, 1e-12, d)
+
+
+def _ray_terms(
+    lo: np.ndarray, hi: np.ndarray, P: np.ndarray, r: np.ndarray, eps: np.ndarray, Dw: np.ndarray,
+    rw: np.ndarray, epsw: np.ndarray, cap: float, chunk: int,
+) -> tuple[np.ndarray, np.ndarray]:
+    """(mean capped point residual (M,), seen-through pixel count (M,)) of M boxes; see module docstring.
+
+    lo, hi (M, 3) box-frame bounds m; P (N, 3) object points in the box frame, r (N,) their ranges
+    m, eps (N,) tolerances m; Dw (Q, 3) unit rays of the free-space pixels in the box frame, rw
+    (Q,) their measured ranges m, epsw (Q,) tolerances m.
+    """
+    M = lo.shape[0]
+    inv_p = _safe_inv(P / r[:, None])[None]
+    inv_w = _safe_inv(Dw)[None]
+    own = np.empty(M)
+    free = np.zeros(M)
+    step = max(1, chunk // max(P.shape[0] + Dw.shape[0], 1))
+    for a in range(0, M, step):
+        L, H = lo[a:a + step, None, :], hi[a:a + step, None, :]
+        tn, tf = ray_box_entry(L, H, inv_p)
+        hit = (tn <= tf) & (tf > 0)
+        e_hit = np.abs(np.maximum(tn, 0.0) - r[None])
+        e_miss = np.linalg.norm(np.maximum(np.maximum(L - P[None], P[None] - H), 0.0), axis=-1)
+        e = np.where(hit, e_hit, e_miss) / eps[None]
+        own[a:a + step] = np.minimum(e, cap).mean(1)
+        if Dw.shape[0]:
+            tn, tf = ray_box_entry(L, H, inv_w)
+            hit = (tn <= tf) & (tf > 0)
+            through = (rw[None] - np.maximum(tn, 0.0)) / epsw[None] - 1.0
+            free[a:a + step] = np.where(hit, np.clip(through, 0.0, 1.0), 0.0).sum(1)
+    return own, free
+
+
+def _grid_ray_terms(
+    opts: tuple[np.ndarray, np.ndarray, np.ndarray], P: np.ndarray, eps: np.ndarray, Dw: np.ndarray, rw: np.ndarray,
+    epsw: np.ndarray, cap: float, chunk: int,
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_ray_terms` of every box of a product grid: (own, free), each (nU, nY, nV).
+
+    opts: intervals (nU, 2), (nY, 2), (nV, 2) m along u, y, v; the box (i, j, k) is
+    U[i] x Y[j] x V[k]. The slab test and the point-to-box distance factor over the axes, so the
+    per-axis parts are computed once per interval and combined by broadcasting.
+    """
+    r = np.linalg.norm(P, axis=1)
+    inv_p = _safe_inv(P / r[:, None])
+    inv_w = _safe_inv(Dw)
+    per_axis_p, per_axis_w = [], []
+    for a, A in enumerate(opts):
+        t0, t1 = A[:, :1] * inv_p[None, :, a], A[:, 1:] * inv_p[None, :, a]
+        dist = np.maximum(np.maximum(A[:, :1] - P[None, :, a], P[None, :, a] - A[:, 1:]), 0.0)
+        per_axis_p.append((np.minimum(t0, t1), np.maximum(t0, t1), dist ** 2))
+        w0, w1 = A[:, :1] * inv_w[None, :, a], A[:, 1:] * inv_w[None, :, a]
+        per_axis_w.append((np.minimum(w0, w1), np.maximum(w0, w1)))
+    (ulo, uhi, ud), (ylo, yhi, yd), (vlo, vhi, vd) = per_axis_p
+    nU, nY, nV = (len(A) for A in opts)
+    own = np.empty((nU, nY, nV))
+    free = np.zeros((nU, nY, nV))
+    step = max(1, chunk // max(nY * nV * (P.shape[0] + Dw.shape[0]), 1))
+    for a in range(0, nU, step):
+        s = slice(a, a + step)
+        tn = np.maximum(np.maximum(ulo[s, None, None], ylo[None, :, None]), vlo[None, None])
+        tf = np.minimum(np.minimum(uhi[s, None, None], yhi[None, :, None]), vhi[None, None])
+        hit = (tn <= tf) & (tf > 0)
+        e_hit = np.abs(np.maximum(tn, 0.0) - r)
+        e_miss = np.sqrt(ud[s, None, None] + yd[None, :, None] + vd[None, None])
+        own[s] = np.minimum(np.where(hit, e_hit, e_miss) / eps, cap).mean(-1)
+        if Dw.shape[0]:
+            (wulo, wuhi), (wylo, wyhi), (wvlo, wvhi) = per_axis_w
+            tn = np.maximum(np.maximum(wulo[s, None, None], wylo[None, :, None]), wvlo[None, None])
+            tf = np.minimum(np.minimum(wuhi[s, None, None], wyhi[None, :, None]), wvhi[None, None])
+            through = (rw - np.maximum(tn, 0.0)) / epsw - 1.0
+            free[s] = np.where((tn <= tf) & (tf > 0), np.clip(through, 0.0, 1.0), 0.0).sum(-1)
+    return own, free
+
+
+def _projected_xyxy(lo: np.ndarray, hi: np.ndarray, theta: float, Rw: np.ndarray, K: np.ndarray,
+                    near: float = 0.05) -> np.ndarray:
+    """2D boxes (M, 4) px of box-frame boxes lo, hi (M, 3) m; NaN where a corner is nearer than ``near``."""
+    sel = np.array([[(k >> a) & 1 for a in range(3)] for k in range(8)], dtype=bool)  # (8, 3) corner picks
+    C = np.where(sel[None], hi[:, None, :], lo[:, None, :])  # (M, 8, 3) box frame
+    c, s = np.cos(theta), np.sin(theta)
+    Xw = np.stack([C[..., 0] * c - C[..., 2] * s, C[..., 1], C[..., 0] * s + C[..., 2] * c], -1)
+    X = Xw @ Rw  # world -> camera: x_cam = Rw.T x_w, in row-vector form x_w @ Rw
+    z = X[..., 2]
+    ok = np.all(z >= near, axis=1)
+    zz = np.where(z >= near, z, 1.0)
+    px = (K[0, 0] * X[..., 0] + K[0, 1] * X[..., 1]) / zz + K[0, 2]
+    py = K[1, 1] * X[..., 1] / zz + K[1, 2]
+    out = np.stack([px.min(1), py.min(1), px.max(1), py.max(1)], 1)
+    return np.where(ok[:, None], out, np.nan)
+
+
+def _box_terms(proj: np.ndarray, box: np.ndarray, rect: np.ndarray | None, tol: float) -> tuple[np.ndarray, ...]:
+    """(cover gap (M,), overshoot (M,)) of projected boxes proj (M, 4) px against the 2D box (4,) px.
+
+    Both are summed per-side distances beyond ``tol`` px over the 2D box's width / height; proj
+    is first clipped to the image rect (4,) when given. NaN projections get a gap of 4 (all sides).
+    """
+    if rect is not None:
+        proj = np.concatenate([np.maximum(proj[:, :2], rect[:2]), np.minimum(proj[:, 2:], rect[2:])], 1)
+    scale = np.maximum(np.array([box[2] - box[0], box[3] - box[1]] * 2), 1.0)
+    inside = np.concatenate([proj[:, :2] - box[:2], box[2:] - proj[:, 2:]], 1)  # > 0: the 2D box is not covered
+    gap = np.maximum(inside - tol, 0.0) / scale
+    over = np.maximum(-inside - tol, 0.0) / scale
+    bad = ~np.all(np.isfinite(proj), 1)
+    return np.where(bad, 4.0, gap.sum(1)), np.where(bad, 0.0, over.sum(1))
+
+
+def _prior_loss(dims: np.ndarray, mn: np.ndarray, mx: np.ndarray, cfg: PriorFitConfig) -> np.ndarray:
+    """Size-prior loss (M,) of dims (M, 3) m against sorted ranges mn, mx (3,) m (module docstring)."""
+    d = np.log(np.sort(np.maximum(dims, 1e-6), axis=1))
+    lmn, lmx = np.log(mn), np.log(mx)
+    out = np.maximum(lmn - d, 0.0) + np.maximum(d - lmx, 0.0)
+    half = np.maximum(0.5 * (lmx - lmn), 0.05)
+    pull = ((d - 0.5 * (lmn + lmx)) / half) ** 2
+    return ((out / cfg.prior_log_tol) ** 2).sum(1) + cfg.prior_pull * pull.sum(1)
+
+
+def placement_losses(
+    lo: np.ndarray, hi: np.ndarray, theta: float, Rw: np.ndarray, P: np.ndarray, eps: np.ndarray, Dw: np.ndarray,
+    rw: np.ndarray, epsw: np.ndarray, n_norm: float, K: np.ndarray, box_xyxy: np.ndarray, rect: np.ndarray | None,
+    occlusion: float, mn: np.ndarray, mx: np.ndarray, cfg: PriorFitConfig,
+    ray_terms: tuple[np.ndarray, np.ndarray] | None = None,
+) -> dict[str, np.ndarray]:
+    """Loss terms (each (M,)) and their weighted sum ``total`` for M upright boxes sharing yaw theta.
+
+    lo, hi (M, 3) m bounds over the box frame (u, y, v) of yaw theta rad; Rw (3, 3) world_from_cam;
+    P (N, 3) object points in the box frame, eps (N,) m their tolerances; Dw (Q, 3) unit rays of
+    free-space pixels in the box frame, rw (Q,) m their measured ranges, epsw (Q,) m; n_norm: the
+    object's pixel count among those pixels (free-space normaliser); K (3, 3) px; box_xyxy (4,)
+    px the 2D box; rect (4,) px the image rect or None; occlusion in [0, 1]; mn, mx (3,) m sorted
+    prior ranges. ray_terms: the (rays, seen-through count) pair when already computed (by
+    :func:`_grid_ray_terms`), else it is computed here.
+    """
+    if ray_terms is None:
+        r = np.linalg.norm(P, axis=1)
+        ray_terms = _ray_terms(lo, hi, P, r, eps, Dw, rw, epsw, cfg.residual_cap, cfg.chunk)
+    own, free = ray_terms
+    free = free / max(n_norm, 1.0)
+    cover, over = _box_terms(_projected_xyxy(lo, hi, theta, Rw, K), box_xyxy, rect, cfg.cover_tol_px)
+    prior = _prior_loss(hi - lo, mn, mx, cfg)
+    total = (cfg.w_points * own + cfg.w_free * free + cfg.w_cover * cover
+             + cfg.w_exceed * (1.0 - occlusion) * over + cfg.w_prior * prior)
+    return {"total": total, "rays": own, "free_space": free, "cover": cover, "overshoot": over, "prior": prior}
+
+
+def _yaw_modes(xz: np.ndarray, eps: float, cfg: PriorFitConfig) -> np.ndarray:
+    """The ``n_yaws`` best distinct yaws (rad, in [0, pi/2)) of the footprint rectangle fit of xz (N, 2) m."""
+    grid = np.arange(cfg.yaw_steps) * (0.5 * np.pi / cfg.yaw_steps)
+    scores = rectangle_fit_scores(xz, grid, eps, cfg.extent_quantile)
+    sep = np.deg2rad(cfg.yaw_min_sep_deg)
+    modes: list[float] = []
+    for k in np.argsort(-scores, kind="stable"):
+        d = np.abs((grid[k] - np.asarray(modes) + np.pi / 4) % (np.pi / 2) - np.pi / 4)
+        if not modes or np.all(d >= sep):
+            modes.append(float(grid[k]))
+            if len(modes) == cfg.n_yaws:
+                break
+    out = []
+    for m in modes:
+        fine = m + np.deg2rad(np.linspace(-cfg.yaw_refine_deg, cfg.yaw_refine_deg, 7))
+        out.append(float(fine[int(np.argmax(rectangle_fit_scores(xz, fine, eps, cfg.extent_quantile)))]))
+    return np.mod(np.asarray(out), np.pi / 2)
+
+
+def _axis_options(lo: float, hi: float, sizes: np.ndarray, cfg: PriorFitConfig) -> np.ndarray:
+    """Intervals (k, 2) m along one axis: the visible [lo, hi] and each longer target size at n_offsets shifts."""
+    vis = hi - lo
+    if vis < cfg.min_dim_m:
+        mid = 0.5 * (lo + hi)
+        lo, hi, vis = mid - 0.5 * cfg.min_dim_m, mid + 0.5 * cfg.min_dim_m, cfg.min_dim_m
+    s = sizes[sizes > vis * (1.0 + cfg.extend_min_rel)]
+    f = np.linspace(0.0, 1.0, cfg.n_offsets) if cfg.n_offsets > 1 else np.array([0.5])
+    a0 = lo - f[None, :] * (s[:, None] - vis)
+    ext = np.stack([a0, a0 + s[:, None]], -1).reshape(-1, 2)
+    return np.concatenate([[[lo, hi]], ext])
+
+
+def _height_options(y_top: float, y_bot: float, y_floor: float | None, sizes: np.ndarray, touches_top: bool,
+                    cfg: PriorFitConfig) -> np.ndarray:
+    """(top, bottom) intervals (k, 2) m along gravity (y down), containing the visible [y_top, y_bot].
+
+    Bottoms: the visible bottom, and the floor when it is within ``floor_snap_m`` (the object stands
+    on it) or a target size reaches it. The bottom grows downwards to a target size unless that
+    passes the floor; the top grows upwards only when the 2D box touches the image top (truncated).
+    """
+    vis = y_bot - y_top
+    lowest = None if y_floor is None else y_floor + cfg.floor_tol_m
+    opts = [(y_top, y_bot)]
+    bottoms = [y_bot]
+    if y_floor is not None and y_floor > y_top + cfg.min_dim_m and y_floor >= y_bot - cfg.floor_tol_m:
+        if y_floor - y_bot <= cfg.floor_snap_m or np.any(sizes >= y_floor - y_top):
+            bottoms.append(y_floor)
+            opts.append((y_top, y_floor))
+    for s in sizes[sizes > vis * (1.0 + cfg.extend_min_rel)]:
+        if lowest is None or y_top + s <= lowest:
+            opts.append((y_top, y_top + s))
+        if touches_top:
+            opts.extend((b - s, b) for b in bottoms if b - s < y_top)
+    o = np.asarray(opts, dtype=np.float64)
+    return np.unique(np.round(o, 4), axis=0)
+
+
+def _free_space_rays(
+    depth_m: np.ndarray | None, K: np.ndarray, box: np.ndarray, cfg: PriorFitConfig, rng: np.random.Generator,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Measured pixels around the 2D box: (points (Q, 3) m camera frame, inside_box (Q,) bool)."""
+    if depth_m is None or cfg.n_free_rays == 0:
+        return np.zeros((0, 3)), np.zeros(0, dtype=bool)
+    H, W = depth_m.shape
+    bw, bh = box[2] - box[0], box[3] - box[1]
+    x0 = int(np.clip(np.floor(box[0] - cfg.window_expand * bw), 0, W - 1))
+    x1 = int(np.clip(np.ceil(box[2] + cfg.window_expand * bw), 0, W - 1))
+    y0 = int(np.clip(np.floor(box[1] - cfg.window_expand * bh), 0, H - 1))
+    y1 = int(np.clip(np.ceil(box[3] + cfg.window_expand * bh), 0, H - 1))
+    sub = np.asarray(depth_m[y0:y1 + 1, x0:x1 + 1], dtype=np.float64)
+    rows, cols = np.nonzero(np.isfinite(sub) & (sub > 0))
+    if rows.size > cfg.n_free_rays:
+        keep = rng.choice(rows.size, cfg.n_free_rays, replace=False)
+        rows, cols = rows[keep], cols[keep]
+    z = sub[rows, cols]
+    u, v = cols + x0, rows + y0
+    rays = np.stack([u, v, np.ones_like(z)], -1) @ np.linalg.inv(K).T
+    X = rays * (z / rays[:, 2])[:, None]
+    inside = (u >= box[0]) & (u <= box[2]) & (v >= box[1]) & (v <= box[3])
+    return X, inside
+
+
+@dataclass
+class _YawBlock:
+    """The placements of one yaw hypothesis: theta rad; lo, hi (M, 3) m box-frame bounds; coarse
+    (M,) losses; points (N, 3) m and free-space rays (Q, 3) unit in the box frame; the visible
+    extent lo_visible, hi_visible (3,) m; y_floor m or None; visible: index of the visible-extent box."""
+
+    theta: float
+    lo: np.ndarray
+    hi: np.ndarray
+    coarse: np.ndarray
+    points: np.ndarray
+    rays: np.ndarray
+    lo_visible: np.ndarray
+    hi_visible: np.ndarray
+    y_floor: float | None
+    visible: int
+
+
+def fit_prior_box(
+    obj: ObjectPoints,
+    gravity: np.ndarray,
+    prior: Mapping[str, Any] | Any,
+    K: np.ndarray,
+    box2d_xyxy: np.ndarray,
+    cfg: PriorFitConfig,
+    rng: np.random.Generator,
+    floor: tuple[np.ndarray, float] | None = None,
+    depth_m: np.ndarray | None = None,
+) -> FitResult:
+    """Fit an upright box to an object's visible points, extended to its category's size prior.
+
+    obj.points (N, 3) m camera frame (obj.occlusion_ratio weighs the 2D overshoot); gravity (3,)
+    down in the camera frame; prior: the category's sorted size ranges (see :func:`prior_ranges`);
+    K (3, 3) px and box2d_xyxy (4,) px at the depth map's resolution; floor optional (normal_down
+    (3,), offset m) with normal_down . x = offset; depth_m (H, W) m optional, the image's depth
+    map (0 = no measurement), for the free-space term and the image rect (else obj.image_size).
+    Diagnostics: loss terms of the chosen box (loss, loss_rays, loss_free_space, loss_cover,
+    loss_overshoot, loss_prior), visible_loss (the same total for the visible-extent box of the
+    chosen yaw), extend_u_m / extend_h_m / extend_v_m (growth past the visible extent),
+    floor_contact, n_placements, n_fit_points, n_free_rays.
+    Raises ValueError with fewer than 3 points or a malformed prior.
+    """
+    g = np.asarray(gravity, dtype=np.float64)
+    g = g / np.linalg.norm(g)
+    K = np.asarray(K, dtype=np.float64)
+    box = np.asarray(box2d_xyxy, dtype=np.float64)
+    mn, mx = prior_ranges(prior)
+    P = np.asarray(obj.points, dtype=np.float64)
+    if P.shape[0] < 3:
+        raise ValueError(f"too few points: {P.shape[0]} for prior_fit")
+    if P.shape[0] > cfg.max_points:
+        P = P[rng.choice(P.shape[0], cfg.max_points, replace=False)]
+    Rw = gravity_aligned_frame(g)
+    Pw = P @ Rw.T
+    r = np.linalg.norm(P, axis=1)
+    eps = cfg.inlier_m + cfg.inlier_rel * r
+    dist = float(np.median(r))
+    thetas = _yaw_modes(Pw[:, [0, 2]], cfg.inlier_m + cfg.inlier_rel * dist, cfg)
+
+    if depth_m is not None:
+        rect = np.array([0.0, 0.0, depth_m.shape[1] - 1.0, depth_m.shape[0] - 1.0])
+    elif obj.image_size is not None:
+        rect = np.array([0.0, 0.0, obj.image_size[0] - 1.0, obj.image_size[1] - 1.0])
+    else:
+        rect = None
+    Xf, inside = _free_space_rays(depth_m, K, box, cfg, rng)
+    Xfw = Xf @ Rw.T
+    rf = np.linalg.norm(Xf, axis=1)
+    epsf = cfg.inlier_m + cfg.inlier_rel * rf
+    n_norm = float(inside.sum())
+    touches_top = rect is not None and box[1] <= rect[1] + 1.0
+
+    sizes = np.unique(np.round((np.sqrt(mn * mx)[:, None] * np.asarray(cfg.size_factors)[None]).ravel(), 4))
+    q = cfg.extent_quantile
+    i_c = rng.choice(P.shape[0], min(cfg.coarse_points, P.shape[0]), replace=False)
+    i_f = rng.choice(Xf.shape[0], min(cfg.coarse_free_rays, Xf.shape[0]), replace=False)
+    n_norm_c = n_norm * i_f.size / max(Xf.shape[0], 1)
+    blocks: list[_YawBlock] = []
+    for theta in thetas:
+        Pb = _to_box_frame(Pw, theta)
+        lo_v = np.quantile(Pb, q, axis=0)
+        hi_v = np.quantile(Pb, 1.0 - q, axis=0)
+        y_floor = None
+        if floor is not None:
+            n_w = Rw @ np.asarray(floor[0], dtype=np.float64)
+            if abs(n_w[1]) > 1e-6:
+                c, s = np.cos(theta), np.sin(theta)
+                uc, vc = 0.5 * (lo_v[[0, 2]] + hi_v[[0, 2]])
+                xc, zc = uc * c - vc * s, uc * s + vc * c
+                y_floor = (float(floor[1]) - n_w[0] * xc - n_w[2] * zc) / n_w[1]
+        U = _axis_options(lo_v[0], hi_v[0], sizes, cfg)
+        V = _axis_options(lo_v[2], hi_v[2], sizes, cfg)
+        Y = _height_options(float(lo_v[1]), float(hi_v[1]), y_floor, sizes, touches_top, cfg)
+        iu, iy, iv = (a.ravel() for a in np.meshgrid(np.arange(len(U)), np.arange(len(Y)), np.arange(len(V)),
+                                                     indexing="ij"))
+        lo = np.stack([U[iu, 0], Y[iy, 0], V[iv, 0]], 1)
+        hi = np.stack([U[iu, 1], Y[iy, 1], V[iv, 1]], 1)
+        # U[0], V[0] are the visible intervals; Y's visible one is wherever np.unique sorted it.
+        jy = int(np.argmin(np.abs(Y - np.round([lo_v[1], hi_v[1]], 4)).sum(1)))
+        Du = _to_box_frame(Xfw, theta) / np.maximum(rf, 1e-9)[:, None]
+        grid = _grid_ray_terms((U, Y, V), Pb[i_c], eps[i_c], Du[i_f], rf[i_f], epsf[i_f], cfg.residual_cap,
+                               cfg.chunk)
+        coarse = placement_losses(lo, hi, theta, Rw, Pb[i_c], eps[i_c], Du[i_f], rf[i_f], epsf[i_f], n_norm_c,
+                                  K, box, rect, obj.occlusion_ratio, mn, mx, cfg,
+                                  ray_terms=(grid[0].ravel(), grid[1].ravel()))["total"]
+        blocks.append(_YawBlock(theta, lo, hi, coarse, Pb, Du, lo_v, hi_v, y_floor, jy * len(V)))
+
+    # The best placements over every yaw (and each yaw's visible-extent box), rescored on all
+    # points and pixels.
+    all_coarse = np.concatenate([b.coarse for b in blocks])
+    kth = min(cfg.n_rescore, all_coarse.size) - 1
+    cut = np.partition(all_coarse, kth)[kth]
+    best: tuple[float, _YawBlock, int, dict[str, np.ndarray], np.ndarray] | None = None
+    for blk in blocks:
+        sel = np.flatnonzero(blk.coarse <= cut)
+        sel = np.concatenate([[blk.visible], sel[sel != blk.visible]])
+        terms = placement_losses(blk.lo[sel], blk.hi[sel], blk.theta, Rw, blk.points, eps, blk.rays, rf, epsf,
+                                 n_norm, K, box, rect, obj.occlusion_ratio, mn, mx, cfg)
+        k = int(np.argmin(terms["total"]))
+        if best is None or terms["total"][k] < best[0]:
+            best = (float(terms["total"][k]), blk, k, terms, sel)
+    assert best is not None
+    total, blk, k, terms, sel = best
+    lo, hi = blk.lo[sel[k]], blk.hi[sel[k]]
+    center, dims, R = footprint_box(Rw, g, blk.theta, lo[[0, 2]], hi[[0, 2]], float(lo[1]), float(hi[1]))
+    grown = (hi - lo) - (blk.hi_visible - blk.lo_visible)
+    diag = {
+        "loss": total,
+        **{f"loss_{n}": float(v[k]) for n, v in terms.items() if n != "total"},
+        "visible_loss": float(terms["total"][0]),
+        "extend_u_m": float(grown[0]),
+        "extend_h_m": float(grown[1]),
+        "extend_v_m": float(grown[2]),
+        "floor_contact": float(blk.y_floor is not None and abs(hi[1] - blk.y_floor) <= cfg.floor_tol_m),
+        "n_placements": float(sum(b.lo.shape[0] for b in blocks)),
+        "n_fit_points": float(P.shape[0]),
+        "n_free_rays": float(Xf.shape[0]),
+    }
+    return FitResult(center=center, dimensions=dims, R=R, diagnostics=diag)

@@ -1,0 +1,208 @@
+"""Generator prior_fit: crafted partial views, and the issue's bar on sparse-depth synth scenes.
+
+The bar: on ``synth --preset eval --sparse-depth`` scenes (sizes drawn up to 2x off the builtin
+priors), prior_fit's share of raw candidates with 3D IoU >= 0.25 on partly visible objects is
+above ransac_pca's. Partly visible (our definition): GT visibility < 0.9, or GT truncation > 0,
+or fewer than ``FEW_POINTS`` object points (``candidates_raw.n_points``, the cleaned count).
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pytest
+
+from datagen.geometry import gravity_aligned_frame, gravity_from_roll_pitch, iou_3d, upright_rotation
+from datagen.lifting import ObjectPoints, RansacPcaConfig, fit_ransac_pca
+from datagen.lifting.prior_fit import fit_prior_box, prior_ranges, ray_box_entry
+from datagen.lifting.prior_fit_config import PriorFitConfig
+
+REPO = Path(__file__).resolve().parents[1]
+FEW_POINTS = 100
+SCENES, SEED = 16, 3
+
+
+def _prior(short, middle, long):
+    """A size prior (dict) with each sorted axis' range = nominal x [0.6, 1.6]."""
+    names = ("shortest", "middle", "longest")
+    out = {}
+    for n, v in zip(names, (short, middle, long), strict=True):
+        out[f"{n}_min"], out[f"{n}_max"] = 0.6 * v, 1.6 * v
+    return out
+
+
+def _scene_of_one_box(dims, yaw_deg, center_w, faces, K, size, n_per_face=400, seed=0):
+    """Points on some faces of an upright box, its depth map, and its 2D box.
+
+    dims (W, H, L) m; center_w (3,) m in the gravity-aligned frame; faces among '+x', '-x', '+z',
+    '-z', 'top' of the box's local frame; K (3, 3) px, size (w, h) px. Returns (points (N, 3) m
+    camera frame, depth (h, w) m of every box face seen, box2d (4,) px, center (3,), R (3, 3), g (3,)).
+    """
+    rng = np.random.default_rng(seed)
+    g = gravity_from_roll_pitch(0.0, np.deg2rad(15.0))
+    Rw = gravity_aligned_frame(g)
+    center = Rw.T @ np.asarray(center_w, dtype=np.float64)
+    R = upright_rotation(g, np.deg2rad(yaw_deg))
+    W, H, L = dims
+    ext = np.array([L, H, W])
+    pts = []
+    for f in faces:
+        p = (rng.random((n_per_face, 3)) - 0.5) * ext
+        if f == "top":
+            p[:, 1] = -H / 2
+        else:
+            ax = {"x": 0, "z": 2}[f[1]]
+            p[:, ax] = (0.5 if f[0] == "+" else -0.5) * ext[ax]
+        pts.append(p)
+    P = np.concatenate(pts) @ R.T + center
+    uv = P @ K.T
+    uv = uv[:, :2] / uv[:, 2:]
+    w, h = size
+    depth = np.zeros((h, w), dtype=np.float32)
+    ij = np.round(uv).astype(int)
+    ok = (ij[:, 0] >= 0) & (ij[:, 0] < w) & (ij[:, 1] >= 0) & (ij[:, 1] < h)
+    depth[ij[ok, 1], ij[ok, 0]] = P[ok, 2]
+    box2d = np.array([uv[:, 0].min(), uv[:, 1].min(), uv[:, 0].max(), uv[:, 1].max()])
+    return P, depth, box2d, center, R, g
+
+
+def _iou(fit, center, dims, R):
+    return float(iou_3d(fit.center[None], fit.dimensions[None], fit.R[None], center[None], np.asarray(dims)[None],
+                        R[None])[0])
+
+
+def test_prior_ranges_and_validation():
+    mn, mx = prior_ranges(_prior(0.2, 0.5, 1.0))
+    np.testing.assert_allclose(mn, [0.12, 0.3, 0.6])
+    np.testing.assert_allclose(mx, [0.32, 0.8, 1.6])
+    with pytest.raises(ValueError, match="lacks"):
+        prior_ranges({"shortest_min": 0.1})
+    with pytest.raises(ValueError, match="ordered"):
+        prior_ranges({**_prior(0.2, 0.5, 1.0), "middle_max": 0.1})
+
+
+def test_ray_box_entry_is_the_slab_distance():
+    lo = np.array([[[-1.0, -1.0, 4.0]]])
+    hi = np.array([[[1.0, 1.0, 6.0]]])
+    d = np.array([[0.0, 0.0, 1.0], [0.6, 0.0, 0.8], [0.0, 1.0, 0.0]])
+    inv = 1.0 / np.where(d == 0, 1e-12, d)
+    tn, tf = ray_box_entry(lo, hi, inv[None])
+    assert tn[0, 0] == pytest.approx(4.0) and tf[0, 0] == pytest.approx(6.0)
+    assert tn[0, 1] > tf[0, 1]  # the oblique ray passes beside the box (x = 3 at z = 4)
+    assert not (tn[0, 2] <= tf[0, 2] and tf[0, 2] > 0)
+
+
+def test_one_visible_face_extends_to_the_prior_away_from_the_camera():
+    """Only the front face is seen (no top): the hidden depth comes from the prior, behind the face."""
+    K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+    dims = np.array([0.8, 0.9, 1.2])  # W (depth, hidden), H, L
+    # yaw 0: local z (W) is along world z, so '-z' is the face towards the camera.
+    P, depth, box2d, center, R, g = _scene_of_one_box(dims, 0.0, [0.2, 0.5, 4.0], ["-z"], K, (640, 480))
+    obj = ObjectPoints(points=P, anchors=P[:256], n_points=len(P), occlusion_ratio=0.0, source="mask",
+                       box_xyxy=box2d, K=K, image_size=(640, 480))
+    prior = _prior(0.8, 0.9, 1.2)
+    fit = fit_prior_box(obj, g, prior, K, box2d, PriorFitConfig(), np.random.default_rng(0), depth_m=depth)
+    # The hidden extent (the box's W) is the prior's, placed behind the visible face.
+    assert sorted(fit.dimensions) == pytest.approx(sorted(dims), rel=0.2)
+    assert fit.diagnostics["extend_v_m"] + fit.diagnostics["extend_u_m"] > 0.5
+    assert np.linalg.norm(fit.center - center) < 0.15
+    assert _iou(fit, center, dims, R) > 0.6
+
+
+def test_points_on_the_near_faces_put_the_box_behind_them():
+    """Two faces and the top seen: the box grows away from the camera, not towards it (rays)."""
+    K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+    dims = np.array([0.5, 0.6, 0.9])
+    P, depth, box2d, center, R, g = _scene_of_one_box(dims, 30.0, [0.0, 0.6, 3.5], ["-z", "+x", "top"], K,
+                                                      (640, 480))
+    # Keep only the half of the points nearest the camera: the far part of the object is occluded.
+    keep = P[:, 2] < np.median(P[:, 2])
+    P = P[keep]
+    obj = ObjectPoints(points=P, anchors=P[:256], n_points=len(P), occlusion_ratio=0.3, source="mask")
+    fit = fit_prior_box(obj, g, _prior(0.5, 0.6, 0.9), K, box2d, PriorFitConfig(), np.random.default_rng(1))
+    ransac = fit_ransac_pca(obj, g, RansacPcaConfig(), np.random.default_rng(1))
+    assert _iou(fit, center, dims, R) > 0.5
+    assert _iou(fit, center, dims, R) > _iou(ransac, center, dims, R)
+
+
+def test_generator_returns_none_without_a_prior(monkeypatch):
+    import stages.prior_fit as pf
+    from stages.candidates import GENERATORS
+
+    assert GENERATORS["prior_fit"] is pf.gen_prior_fit
+    monkeypatch.setattr(pf, "_ACTIVE", [])
+    pf.set_priors({"chair": _prior(0.4, 0.5, 0.9)}, key="test")
+
+    class _Item:
+        obj = {"category_id": "unknown thing", "annotation_id": "a"}
+        ctx = None
+
+    assert pf.gen_prior_fit(_Item(), None, None, np.random.default_rng(0)) is None
+
+
+# ----------------------------------------------------------------------------- synth, sparse depth
+
+
+@pytest.fixture(scope="module")
+def sparse_ws(tmp_path_factory):
+    """Sparse-depth eval scenes, ingested, through stage candidates with ransac_pca and prior_fit."""
+    from datagen.engine import run_stages, until_closure
+    from datagen.ingest import ingest_coco, ingest_omni3d
+    from datagen.store import Workspace
+    from datagen.synth import generate_scenes
+
+    root = tmp_path_factory.mktemp("prior_fit")
+    generate_scenes(root / "sparse", SCENES, SEED, sparse_depth=True, preset="eval")
+    overrides = ['candidates.generators=["ransac_pca", "prior_fit"]']
+    ws = Workspace.init(root / "ws", overrides)
+    ingest_coco(ws, root / "sparse" / "coco.json", root / "sparse", source="synth")
+    ingest_omni3d(ws, root / "sparse" / "omni3d.json", root / "sparse", depth_dir=root / "sparse" / "depth")
+    report = run_stages(ws, until_closure("candidates"), workers=1)
+    assert report.ok, [f for s in report.stages for f in s.failures]
+    return ws
+
+
+def _partly_visible_acc25(ws) -> dict[str, tuple[int, float]]:
+    """generator -> (n, share of IoU >= 0.25) of raw candidates of partly visible objects."""
+    from datagen.evaluation.candidates import EVAL_SQL, candidate_errors
+
+    sql = EVAL_SQL.replace("AS has_mask", "AS has_mask, o.gt_box3d.visibility AS vis, o.gt_box3d.truncation AS trunc,"
+                           " c.n_points AS n_pts")
+    t = ws.query(sql + " AND c.step = 'raw'")
+    iou = candidate_errors(t)["iou"]
+    vis = np.asarray(t["vis"].to_pylist(), dtype=float)
+    trunc = np.asarray(t["trunc"].to_pylist(), dtype=float)
+    n_pts = np.asarray(t["n_pts"].to_pylist(), dtype=float)
+    part = (vis < 0.9) | (trunc > 0) | (n_pts < FEW_POINTS)
+    gen = np.asarray(t["generator"].to_pylist(), dtype=object)
+    return {g: (int((part & (gen == g)).sum()), float(np.mean(iou[part & (gen == g)] >= 0.25))) for g in set(gen)}
+
+
+def test_prior_fit_beats_ransac_pca_on_partly_visible_objects_sparse_depth(sparse_ws):
+    res = _partly_visible_acc25(sparse_ws)
+    n, pf = res["prior_fit"]
+    n_r, rp = res["ransac_pca"]
+    assert n == n_r >= 25, res  # one prior_fit candidate per object: every synth category has a prior
+    assert pf > rp, res
+
+
+def test_eval_candidates_cli_reports_prior_fit(sparse_ws):
+    p = subprocess.run([sys.executable, "-m", "datagen.cli", "eval", "candidates", "-w", str(sparse_ws.root),
+                        "--json"], capture_output=True, text=True, cwd=REPO)
+    assert p.returncode == 0, p.stderr
+    rows = {(r["generator"], r["step"]): r for r in json.loads(p.stdout)["by_generator"]}
+    assert ("prior_fit", "raw") in rows and rows[("prior_fit", "raw")]["n"] == rows[("ransac_pca", "raw")]["n"]
+
+
+def test_prior_fit_rows_carry_diagnostics(sparse_ws):
+    t = sparse_ws.query("SELECT diagnostics FROM candidates_raw WHERE generator = 'prior_fit'")
+    assert t.num_rows > 0
+    d = t["diagnostics"].to_pylist()[0]
+    keys = {k for k, _ in d} if isinstance(d, list) else set(d)
+    assert {"loss", "loss_rays", "loss_free_space", "loss_prior", "extend_v_m"} <= keys
+    assert isinstance(t, pa.Table)
