@@ -14,6 +14,7 @@ from datagen.lifting import (
     mahalanobis_sq,
     sample_anchors,
 )
+from datagen.lifting.object_points import window_median_depth
 
 F = 150.0
 
@@ -223,3 +224,75 @@ def test_occlusion_ratio_two_objects() -> None:
     assert box_only.source == "box"
     assert box_only.occlusion_ratio == pytest.approx(expect, abs=0.06)
     assert np.all(np.abs(box_only.points[:, 2] - 3.0) < 0.05)
+
+
+# ----------------------------------------------------------------------------- denoising, box-side leaks
+
+
+def test_window_median_removes_flying_pixels_and_noise() -> None:
+    rng = np.random.default_rng(0)
+    D = np.full((40, 40), 6.0)
+    D[:, 18:22] = 5.0  # a 4 px wide pole 1 m in front of a wall
+    truth = D.copy()
+    noisy = D + rng.normal(0, 0.08, D.shape)  # Kinect-like noise at ~6 m
+    # Flying pixels: a random mix of pole and wall on the pole's border columns.
+    for c in (18, 21):
+        a = rng.random(40)
+        noisy[:, c] = a * 5.0 + (1 - a) * 6.0
+    valid = np.ones_like(D, dtype=bool)
+    rows, cols = np.nonzero(np.ones_like(D, dtype=bool))
+    med = window_median_depth(noisy, valid, rows, cols, 2).reshape(D.shape)
+    interior = (slice(2, -2), slice(2, -2))
+    assert np.std((med - truth)[interior][:, [c for c in range(36) if not 14 <= c <= 19]]) < 0.04
+    # A 3 x 3 window over the pole (its border columns all flying) keeps the pole's depth, not a mix.
+    med1 = window_median_depth(noisy, valid, rows, cols, 1).reshape(D.shape)
+    assert np.all(np.abs(med1[1:-1, 19:21] - 5.0) < 0.2)
+    # No support in the window: NaN.
+    assert np.isnan(window_median_depth(noisy, np.zeros_like(valid), rows[:3], cols[:3], 1)).all()
+
+
+def test_denoising_thin_far_object_shortens_its_depth_extent() -> None:
+    """A thin far object (bottle-like) under Kinect-like noise: the window median cuts the depth
+    spread of its points, which otherwise reads as a long box along the view."""
+    lo, hi = [-0.05, 0.2, 5.0], [0.05, 1.2, 5.1]
+    depth, (m,) = _room(w=320, h=240, boxes=[(lo, hi)])
+    rng = np.random.default_rng(3)
+    noisy = (depth + rng.normal(0, 0.06, depth.shape)).astype(np.float32)
+    K = _K(320, 240)
+    K[0, 0] = K[1, 1] = 300.0
+    spread = {}
+    for r in (0, 2):
+        cfg = ObjectPointsConfig(denoise_radius_px=r)
+        obj = extract_object_points(noisy, K, _bbox(m), m, [], cfg, np.random.default_rng(0))
+        spread[r] = float(np.quantile(obj.points[:, 2], 0.99) - np.quantile(obj.points[:, 2], 0.01))
+    assert spread[2] < 0.5 * spread[0]
+
+
+def test_denoising_leaves_clean_depth_alone() -> None:
+    """Noise-free depth: the medians would only round the box's edges, so the points stay exact."""
+    lo, hi = [-0.4, 0.6, 3.3], [0.3, 1.2, 3.8]
+    depth, (m,) = _room(boxes=[(lo, hi)])
+    a = extract_object_points(depth, _K(160, 120), _bbox(m), m, [], ObjectPointsConfig(), np.random.default_rng(0))
+    b = extract_object_points(depth, _K(160, 120), _bbox(m), m, [], ObjectPointsConfig(denoise_radius_px=0),
+                              np.random.default_rng(0))
+    np.testing.assert_array_equal(a.points, b.points)
+
+
+def test_box_path_prefers_the_object_over_a_nearer_occluder_crossing_the_box() -> None:
+    """A bar in front covers the lower left of the object's box and goes on past its left side.
+    The nearer bar used to win; it leaks across the box's side and does not span the box, the
+    object does both, so the object's points are chosen."""
+    obj_lo, obj_hi = [-0.5, 0.3, 4.0], [0.5, 1.2, 4.5]
+    bar_lo, bar_hi = [-2.0, 0.5, 2.5], [0.25, 1.2, 2.7]
+    depth, (m_obj, _m_bar) = _room(w=320, h=240, boxes=[(obj_lo, obj_hi), (bar_lo, bar_hi)])
+    rng = np.random.default_rng(0)
+    depth = (depth + rng.normal(0, 0.003, depth.shape)).astype(np.float32)
+    K = _K(320, 240)
+    g = np.array([0.0, 1.0, 0.0])
+    obj = extract_object_points(depth, K, _bbox(m_obj), None, None, ObjectPointsConfig(), np.random.default_rng(0),
+                                gravity=g, floor=(g, 1.2))
+    assert _inside(obj.points, obj_lo, obj_hi, tol=0.05).mean() > 0.9
+    no_leak = ObjectPointsConfig(leak_power=0.0, span_power=0.0, leak_max=1.0)
+    old = extract_object_points(depth, K, _bbox(m_obj), None, None, no_leak, np.random.default_rng(0), gravity=g,
+                                floor=(g, 1.2))
+    assert _inside(old.points, obj_lo, obj_hi, tol=0.05).mean() < 0.5  # the cue is what decides

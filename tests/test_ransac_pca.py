@@ -246,3 +246,71 @@ def test_synth_scenes_quality(tmp_path) -> None:
     assert med["mask"] >= 0.3, med
     assert med["box"] > med["base"], med
     assert share["box"] >= share["base"], share
+
+
+# ----------------------------------------------------------------------------- the 2D box as a constraint
+
+_K600 = np.array([[600.0, 0.0, 319.5], [0.0, 600.0, 239.5], [0.0, 0.0, 1.0]])
+
+
+def _viewed(points: np.ndarray, center: np.ndarray, dims: np.ndarray, R: np.ndarray) -> ObjectPoints:
+    """Points with the view they came from: the GT box's projected 2D box at 640 x 480."""
+    from datagen.geometry.camera import project_boxes
+
+    box = project_boxes(center[None], dims[None], R[None], _K600, (640, 480)).clipped_xyxy[0]
+    return ObjectPoints(points=points, anchors=points[:256], n_points=len(points), occlusion_ratio=0.0,
+                        source="mask", box_xyxy=box, K=_K600, image_size=(640, 480))
+
+
+def test_frustum_growth_recovers_the_hidden_depth_from_the_2d_box() -> None:
+    """Only the front face is seen; the camera looks down on the box, so its far top edge is the
+    2D box's top edge: growing the hidden depth until the projection fills the 2D box recovers it,
+    where min_aspect alone (no view) can only guess 0.3 x the width."""
+    rng = np.random.default_rng(7)
+    g = np.array([0.0, 1.0, 0.0])
+    dims = np.array([0.8, 0.6, 1.0])  # W (depth here), H, L
+    center = np.array([0.2, 0.9, 4.0])  # top at y = 0.6 m below the camera
+    R = upright_rotation(g, 0.0)
+    P = _box_face_points(dims, 0.0, g, center, ["-z"], 800, 0.003, rng)
+    cfg = RansacPcaConfig()
+    with_view = fit_ransac_pca(_viewed(P, center, dims, R), g, cfg, np.random.default_rng(0))
+    blind = fit_ransac_pca(_obj(P), g, cfg, np.random.default_rng(0))
+    assert with_view.dimensions[0] == pytest.approx(0.8, rel=0.1)
+    assert blind.dimensions[0] == pytest.approx(cfg.min_aspect * 1.0, rel=0.1)
+    assert with_view.diagnostics["frustum_gain"] > 0
+    iou = iou_3d(with_view.center[None], with_view.dimensions[None], with_view.R[None], center[None], dims[None],
+                 R[None])[0]
+    assert iou > 0.8
+
+
+def test_frustum_growth_brings_lost_legs_back_down_to_the_box_bottom() -> None:
+    """The lowest 40 % of the object has no points (thin legs lost in cleaning): the bottom grows
+    until the projection reaches the 2D box's bottom, never below the floor."""
+    rng = np.random.default_rng(8)
+    g = np.array([0.0, 1.0, 0.0])
+    dims = np.array([0.6, 0.8, 0.9])
+    center = np.array([-0.2, 0.8, 3.5])  # bottom at y = 1.2
+    R = upright_rotation(g, 0.3)
+    P = _box_face_points(dims, 0.3, g, center, ["-z", "-x", "top"], 600, 0.003, rng)
+    P = P[P[:, 1] < 0.88]  # the box spans y in [0.4, 1.2]; the legs below 0.88 m are gone
+    cfg = RansacPcaConfig()
+    fit = fit_ransac_pca(_viewed(P, center, dims, R), g, cfg, np.random.default_rng(0), floor=(g, 1.2))
+    blind = fit_ransac_pca(_obj(P), g, cfg, np.random.default_rng(0), floor=(g, 1.2))
+    assert blind.dimensions[1] < 0.55  # too far above the floor to snap
+    assert fit.dimensions[1] == pytest.approx(0.8, abs=0.03)
+    assert fit.center[1] + 0.5 * fit.dimensions[1] <= 1.2 + 1e-6  # not below the floor
+    assert fit.diagnostics["frustum_bottom_m"] > 0.2
+
+
+def test_frustum_growth_never_overshoots_the_2d_box() -> None:
+    """A complete L-shaped view already fills the 2D box: nothing grows, and the thin-side prior
+    does not push the projection past the box either."""
+    rng = np.random.default_rng(9)
+    g = np.array([0.0, 1.0, 0.0])
+    dims = np.array([0.2, 0.7, 1.2])  # a thin shelf: W / L = 0.17 < min_aspect
+    center = np.array([0.3, 0.8, 4.0])
+    R = upright_rotation(g, 0.5)
+    P = _box_face_points(dims, 0.5, g, center, _visible_faces(R, center) + ["top"], 600, 0.002, rng)
+    fit = fit_ransac_pca(_viewed(P, center, dims, R), g, RansacPcaConfig(), np.random.default_rng(0))
+    assert fit.diagnostics["grown_thin_side"] == 0.0
+    assert fit.dimensions[0] == pytest.approx(0.2, abs=0.05)

@@ -22,6 +22,15 @@ class ObjectPointsConfig(BaseModel):
     erosion_min_keep: float = Field(
         0.5, gt=0.0, le=1.0, description="erosion radius is halved until at least this share of the mask survives"
     )
+    # Depth denoising (both paths, ours).
+    denoise_radius_px: int = Field(
+        2, ge=0, description="each lifted pixel takes the median depth of its (2r+1)^2 window (mask pixels only on "
+        "the mask path): cuts sensor noise and flying pixels; 0 = off",
+    )
+    denoise_min_noise_rel: float = Field(
+        0.001, ge=0.0, description="(ours) denoise only when the measured depth noise (robust std of depth - "
+        "window median) exceeds this share of the depth",
+    )
     # Box path: background removal.
     box_grid_px: int = Field(
         96, gt=8, description="box-only path: the box is segmented on a grid of about this many cells per side"
@@ -42,6 +51,19 @@ class ObjectPointsConfig(BaseModel):
     keep_depth_m: float = Field(
         0.35, ge=0.0, description="box-only path: other regions within this median-depth gap of the chosen one join it"
     )
+    leak_power: float = Field(
+        2.0, ge=0.0, description="box-only path: a region's score is multiplied by (1 - leak)^this, leak the share "
+        "of its cells at the box's sides whose surface goes on outside the box",
+    )
+    leak_max: float = Field(
+        0.5, ge=0.0, le=1.0, description="box-only path: regions leaking more than this do not join the chosen one"
+    )
+    span_power: float = Field(
+        1.0, ge=0.0, description="box-only path: a candidate region set's score is multiplied by its bounding box's "
+        "share of the 2D box to this power",
+    )
+    leak_band_cells: int = Field(2, ge=1, description="box-only path: grid cells next to each side tested for leaks")
+    leak_gap_px: int = Field(1, ge=0, description="box-only path: the outside depth is read this many px beyond a side")
     support_band_m: float = Field(
         0.03, gt=0.0, description="box-only path: points within this distance of (or below) the support plane are floor"
     )
@@ -72,6 +94,10 @@ class ObjectPointsConfig(BaseModel):
     )
     behind_m: float = Field(0.3, ge=0.0, description="a linked group this far (m) behind the object is dropped")
     behind_rel: float = Field(0.05, ge=0.0, description="plus this share of the object's depth")
+    behind_extent_mask: float = Field(
+        1.5, ge=0.0,
+        description="(ours) mask path: plus this multiple of the object's width across the view (deep objects)",
+    )
     min_cluster_keep: float = Field(
         0.3, ge=0.0, le=1.0, description="if the kept clusters hold less than this share, clustering is not applied"
     )
@@ -110,6 +136,19 @@ class RansacPcaConfig(BaseModel):
     min_dim_m: float = Field(0.02, gt=0.0, description="smallest box dimension (m)")
     face_min_share: float = Field(
         0.1, ge=0.0, description="a rectangle edge counts as a visible face with this share of the edge inliers"
+    )
+    frustum_growth: bool = Field(
+        True, description="(ours) grow the hidden far sides and the bottom until the projection fills the 2D box"
+    )
+    frustum_max_growth: float = Field(
+        2.5, ge=0.0, description="(ours) largest growth of a hidden side, as a multiple of the box's largest extent"
+    )
+    frustum_steps: int = Field(9, ge=2, description="(ours) grid values per grown side (joint grid, then refinement)")
+    frustum_tol_px: float = Field(
+        1.5, ge=0.0, description="(ours) gaps between projected and 2D box edges below this (px) do not count"
+    )
+    frustum_reg: float = Field(
+        0.02, ge=0.0, description="(ours) cost of growth per box extent, so that the least growth that fits wins"
     )
     floor_snap_m: float = Field(
         0.08, ge=0.0, description="bottom within this distance (m) of the floor plane: the box extends to the floor"

@@ -15,6 +15,22 @@ Two sources:
   is large and near wins, regions at a similar depth join it. Wall and floor behind the object
   therefore stay out.
 
+Before lifting, both paths denoise the depth (ours): each lifted pixel takes the median depth of
+its (2r+1)^2 window (r = ``denoise_radius_px``; on the mask path only the mask's pixels vote).
+A Kinect-like sensor has ~8 cm of noise at 7 m and mixes the two surfaces at depth edges (flying
+pixels): both made thin far objects (a 5 cm bottle) read as boxes 30-50 cm long along the view.
+The median cuts the noise by about the window's width and replaces a flying pixel by one of the
+two surfaces. When the depth is already clean (the robust std of depth - median is below
+``denoise_min_noise_rel`` of the depth) it is left alone, as the median would only round creases.
+
+The box path's region choice also uses the 2D box itself (ours): the box is the tight box of the
+object's visible pixels, so (a) nothing of the object lies outside it, and a region whose surface
+goes on smoothly across a side of the box (same depth just outside) is background, a neighbour
+or an occluder entering the box ("leak"); (b) the object's pixels touch all four sides, so the
+chosen set of regions should span the box. Each big region seeds a candidate set (itself plus
+the non-leaking big regions at a similar depth), scored by size x centrality x nearness x
+(1 - leak)^leak_power x span^span_power.
+
 Both are then cleaned the same way: statistical outlier removal (mean kNN distance), HDBSCAN on a
 random subsample with the labels carried to every point by its nearest clustered neighbour,
 keeping the linked group of points that holds the main clusters (see :func:`clean_points`).
@@ -41,6 +57,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from scipy.ndimage import find_objects
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
@@ -67,7 +84,9 @@ class ObjectPoints:
 
     points (N, 3) m, N <= cfg.max_points; anchors (n_anchors, 3) m; n_points: cleaned point count
     before subsampling (estimated as valid region pixels x the share of the working sample that
-    survived cleaning); occlusion_ratio in [0, 1]; source "mask" | "box".
+    survived cleaning); occlusion_ratio in [0, 1]; source "mask" | "box". The 2D view the points
+    came from, for fitters that use the box as a constraint (None when unknown): box_xyxy (4,) px,
+    K (3, 3) and image_size (w, h) px, all at the depth map's resolution.
     """
 
     points: np.ndarray
@@ -75,6 +94,9 @@ class ObjectPoints:
     n_points: int
     occlusion_ratio: float
     source: str
+    box_xyxy: np.ndarray | None = None
+    K: np.ndarray | None = None
+    image_size: tuple[int, int] | None = None
 
 
 # ----------------------------------------------------------------------------- mask erosion
@@ -110,10 +132,61 @@ def erode_mask_adaptive(mask: np.ndarray, cfg: ObjectPointsConfig) -> tuple[np.n
     return m.copy(), 0
 
 
+# ----------------------------------------------------------------------------- depth denoising
+
+
+def window_median_depth(
+    D: np.ndarray, support: np.ndarray, rows: np.ndarray, cols: np.ndarray, radius: int, step: int = 1
+) -> np.ndarray:
+    """Median depth of the ``support`` pixels in the (2 radius + 1)^2 window around each pixel.
+
+    D (h, w) m, support (h, w) bool (pixels that may vote: valid depth, and for masks inside the
+    mask), rows / cols (n,) int pixel indices, step: window stride (a window of radius r sampled
+    every ``step`` px). Returns (n,) m, NaN where no support pixel is in the window.
+    Depth sensors add independent noise per pixel and mix the two surfaces at depth edges (flying
+    pixels); a window median cuts the former by ~ the window's width and replaces the latter by
+    one of the two surfaces, while a surface's shape is kept at scales above the window.
+    """
+    rows = np.asarray(rows, dtype=np.int64)
+    cols = np.asarray(cols, dtype=np.int64)
+    if radius <= 0 or rows.size == 0:
+        return np.where(support[rows, cols], D[rows, cols], np.nan).astype(np.float64)
+    Dp = np.pad(np.where(support, D, np.nan).astype(np.float32), radius, constant_values=np.nan)
+    o = np.arange(-radius, radius + 1, max(1, step))
+    dy, dx = np.meshgrid(o, o, indexing="ij")
+    vals = Dp[(rows + radius)[:, None] + dy.ravel()[None], (cols + radius)[:, None] + dx.ravel()[None]]
+    vals.sort(axis=1)  # NaN last
+    n = np.isfinite(vals).sum(axis=1)
+    idx = np.arange(rows.size)
+    m = np.maximum(n, 1)
+    lo, hi = vals[idx, (m - 1) // 2], vals[idx, m // 2]
+    med = 0.5 * (lo.astype(np.float64) + hi)
+    return np.where(n > 0, med, np.nan)
+
+
+
+def _denoised(z: np.ndarray, med: np.ndarray, cfg: ObjectPointsConfig) -> np.ndarray:
+    """The window medians ``med`` (n,) where the depths ``z`` (n,) m are noisy, else ``z``.
+
+    The noise is measured as the robust std (1.4826 MAD) of z - med; below ``denoise_min_noise_rel``
+    of the median depth (clean or already smooth depth, e.g. a monocular model's) the medians would
+    only round creases (a box's top edge), so the depths stay. NaN medians keep their depth.
+    """
+    ok = np.isfinite(med)
+    if not np.any(ok):
+        return z.astype(np.float64)
+    sigma = 1.4826 * float(np.median(np.abs(z[ok] - med[ok])))
+    if sigma < cfg.denoise_min_noise_rel * float(np.median(z[ok])):
+        return z.astype(np.float64)
+    return np.where(ok, med, z).astype(np.float64)
+
+
 # ----------------------------------------------------------------------------- cleaning
 
 
-def clean_points(points: np.ndarray, cfg: ObjectPointsConfig, rng: np.random.Generator) -> np.ndarray:
+def clean_points(
+    points: np.ndarray, cfg: ObjectPointsConfig, rng: np.random.Generator, behind_extent: float = 0.0
+) -> np.ndarray:
     """Statistical outlier removal, then HDBSCAN keeping the object cluster.
 
     points (N, 3) m -> keep (N,) bool. HDBSCAN runs on at most ``cluster_max_points`` random
@@ -122,8 +195,10 @@ def clean_points(points: np.ndarray, cfg: ObjectPointsConfig, rng: np.random.Gen
     HDBSCAN-clustered points is the object (parts that HDBSCAN splits, e.g. a chair's legs, or
     marks as noise, e.g. the sparse far side, stay in). Other groups are dropped when smaller
     than ``min_group_share`` of the sample or when their mean depth is behind the object's by
-    more than ``behind_m + behind_rel * depth``. Every point is kept when its nearest sample point
-    is in a kept group and within the gap. If that keeps less than
+    more than ``behind_m + behind_rel * depth + behind_extent * width``, width the main group's
+    extent across the view (the mask path allows deep objects: a bed's headboard, a sofa's back,
+    seen behind their front; the box path keeps 0, its background is the risk). Every point is
+    kept when its nearest sample point is in a kept group and within the gap. If that keeps less than
     ``min_cluster_keep``, only the outlier removal applies.
     """
     P = np.asarray(points, dtype=np.float64)
@@ -167,7 +242,11 @@ def clean_points(points: np.ndarray, cfg: ObjectPointsConfig, rng: np.random.Gen
     # Other groups stay unless they are small debris or lie clearly behind the object (background
     # leaking through the mask): parts of one object (a lamp's pole, a shelf's side) are at its depth.
     z_group = np.bincount(comp, weights=S[:, 2]) / size
-    behind = z_group > z_group[main] * (1.0 + cfg.behind_rel) + cfg.behind_m
+    # An object's depth extent is bounded by its size: allow a group behind by up to
+    # behind_extent x the main group's width across the view (a bed's headboard, a sofa's back).
+    xm = S[comp == main, 0]
+    width = float(np.quantile(xm, 0.95) - np.quantile(xm, 0.05)) if xm.size > 1 else 0.0
+    behind = z_group > z_group[main] * (1.0 + cfg.behind_rel) + cfg.behind_m + behind_extent * width
     kept_groups = (size >= cfg.min_group_share * ns) & ~behind
     kept_groups[main] = True
     dist, nn = tree_s.query(P[idx], k=1)
@@ -218,14 +297,18 @@ def _support_plane(
     rng: np.random.Generator,
     gravity: np.ndarray | None,
     floor: tuple[np.ndarray, float] | None,
-) -> np.ndarray:
-    """(N,) bool: points of the floor / support surface (within support_band_m of it, or below it)."""
+) -> tuple[np.ndarray, tuple[np.ndarray, float] | None]:
+    """Points of the floor / support surface (within support_band_m of it, or below it).
+
+    Returns ((N,) bool, the plane (normal_down (3,), offset m) or None when none was found).
+    """
     band = cfg.support_band_m
     if floor is not None:
         n_down, off = np.asarray(floor[0], dtype=np.float64), float(floor[1])
-        return pts @ n_down - off > -band
+        return pts @ n_down - off > -band, (n_down, off)
+    none = np.zeros(pts.shape[0], dtype=bool)
     if pts.shape[0] < 20:
-        return np.zeros(pts.shape[0], dtype=bool)
+        return none, None
     down = (0.0, 1.0, 0.0) if gravity is None else np.asarray(gravity, dtype=np.float64)
     # With gravity known, the support is horizontal to within noise; without, the camera's down
     # is only a guess, within the synth / typical pitch range.
@@ -235,18 +318,67 @@ def _support_plane(
         iterations=cfg.support_iterations, rng=rng, candidate_quantile=0.5, max_score_points=4000,
     )
     if not np.isfinite(off):
-        return np.zeros(pts.shape[0], dtype=bool)
+        return none, None
     s = pts @ n_down - off
     inl = np.abs(s) < band
     # A support carries the object: almost nothing lies below it. A table top found while the
     # floor under it is visible fails this, and so does a plane through the object itself.
     if inl.mean() < cfg.support_min_share or np.mean(s > 3 * band) > 0.02:
-        return np.zeros(pts.shape[0], dtype=bool)
-    return s > -band
+        return none, None
+    return s > -band, (n_down, off)
+
+
+def _outside_depths(
+    depth: np.ndarray, bounds: tuple[int, int, int, int], s: int, gh: int, gw: int, gap: int
+) -> list[np.ndarray | None]:
+    """Depth just outside each side of the crop, next to each grid cell of that side.
+
+    depth (H, W) the full map, bounds (x0, y0, x1, y1) the crop, s the grid stride. For the sides
+    (top, bottom, left, right): (gh or gw,) m, the median valid depth in a 2 px deep strip
+    starting ``gap`` px outside the side, 3 px wide around the cell's row / column (NaN where
+    none is valid); None for a side on the image border.
+    """
+    H, W = depth.shape
+    x0, y0, x1, y1 = bounds
+    out: list[np.ndarray | None] = []
+    cols = np.clip(x0 + np.arange(gw) * s, 0, W - 1)
+    rows = np.clip(y0 + np.arange(gh) * s, 0, H - 1)
+    o = np.arange(-1, 2)
+    for side in range(4):
+        if side == 0:
+            r0 = y0 - gap - 1
+            ok = r0 >= 0
+            rr = np.array([r0, r0 - 1])
+            idx = (np.clip(rr, 0, H - 1)[None, :, None], np.clip(cols[:, None, None] + o, 0, W - 1))
+        elif side == 1:
+            r0 = y1 - 1 + gap + 1
+            ok = r0 <= H - 1
+            rr = np.array([r0, r0 + 1])
+            idx = (np.clip(rr, 0, H - 1)[None, :, None], np.clip(cols[:, None, None] + o, 0, W - 1))
+        elif side == 2:
+            c0 = x0 - gap - 1
+            ok = c0 >= 0
+            cc = np.array([c0, c0 - 1])
+            idx = (np.clip(rows[:, None, None] + o, 0, H - 1), np.clip(cc, 0, W - 1)[None, :, None])
+        else:
+            c0 = x1 - 1 + gap + 1
+            ok = c0 <= W - 1
+            cc = np.array([c0, c0 + 1])
+            idx = (np.clip(rows[:, None, None] + o, 0, H - 1), np.clip(cc, 0, W - 1)[None, :, None])
+        if not ok:
+            out.append(None)
+            continue
+        v = depth[idx].reshape(len(cols) if side < 2 else len(rows), -1).astype(np.float64)
+        v = np.where(np.isfinite(v) & (v > 0), v, np.nan)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN strips
+            out.append(np.nanmedian(v, axis=1))
+    return out
 
 
 def _box_foreground(
-    depth_crop: np.ndarray,
+    depth: np.ndarray,
+    bounds: tuple[int, int, int, int],
     K_crop: np.ndarray,
     cfg: ObjectPointsConfig,
     rng: np.random.Generator,
@@ -254,15 +386,32 @@ def _box_foreground(
     floor: tuple[np.ndarray, float] | None,
     other_crops: list[np.ndarray],
 ) -> tuple[np.ndarray, int, float]:
-    """Foreground of a box crop. Returns (points (M, 3) m on the grid, stride px, occlusion ratio)."""
+    """Foreground of a box crop. Returns (points (M, 3) m on the grid, stride px, occlusion ratio).
+
+    depth (H, W) the full map, bounds (x0, y0, x1, y1) the crop (the box), K_crop its intrinsics.
+    """
+    x0, y0, x1, y1 = bounds
+    depth_crop = depth[y0:y1, x0:x1]
     h, w = depth_crop.shape
     s = max(1, int(np.ceil(max(h, w) / cfg.box_grid_px)))
-    pts, pix = backproject_depth(depth_crop, K_crop, stride=s)
+    valid_c = np.isfinite(depth_crop) & (depth_crop > 0)
+    if cfg.denoise_radius_px > 0:
+        # Denoise the grid samples: each takes the median of its window (all valid pixels vote;
+        # the edges that cut regions below see one surface or the other, not a mix).
+        gr, gc = np.meshgrid(np.arange(0, h, s), np.arange(0, w, s), indexing="ij")
+        Dg = np.zeros_like(depth_crop, dtype=np.float64)
+        med = window_median_depth(depth_crop, valid_c, gr.ravel(), gc.ravel(), cfg.denoise_radius_px)
+        keep = valid_c[gr.ravel(), gc.ravel()] & np.isfinite(med)
+        kr, kc = gr.ravel()[keep], gc.ravel()[keep]
+        Dg[kr, kc] = _denoised(depth_crop[kr, kc], med[keep], cfg)
+        pts, pix = backproject_depth(Dg, K_crop, stride=s)
+    else:
+        pts, pix = backproject_depth(depth_crop, K_crop, stride=s)
     if pts.shape[0] == 0:
         return pts, s, 0.0
     gi, gj = pix[:, 1] // s, pix[:, 0] // s  # grid row, col
     gh, gw = (h + s - 1) // s, (w + s - 1) // s
-    floor_pt = _support_plane(pts, cfg, rng, gravity, floor)
+    floor_pt, plane = _support_plane(pts, cfg, rng, gravity, floor)
 
     z = np.zeros((gh, gw))
     z[gi, gj] = pts[:, 2]
@@ -297,9 +446,36 @@ def _box_foreground(
     # half of the box.
     central = (np.abs(gi - 0.5 * (gh - 1)) <= 0.25 * gh) & (np.abs(gj - 0.5 * (gw - 1)) <= 0.25 * gw)
     c_share = np.bincount(lab_pt, weights=central.astype(np.float64), minlength=n_lab) / np.maximum(cnt, 1)
-    score = np.where(big, cnt * (cfg.central_weight + c_share) * np.exp(-(zmean - z_near) / cfg.near_scale_m), -1.0)
-    best = int(np.argmax(score))
-    sel_lab = big & (np.abs(zmean - zmean[best]) <= cfg.keep_depth_m)
+    hits, tot = _region_leak(depth, bounds, s, z, lab, n_lab, cfg, plane, K_crop)
+    # Each big region seeds a candidate set: it and the big regions at a similar depth that do
+    # not leak. A set is scored by its size, centrality and nearness as before, times
+    # (1 - leak)^leak_power and span^span_power: the object's visible pixels touch all four sides
+    # of its tight box, so the set's bounding box should fill the box.
+    leak_r = np.where(tot > 0, hits / np.maximum(tot, 1), 0.0)
+    r_lo = np.full(n_lab, gh, dtype=np.int64)
+    r_hi = np.full(n_lab, -1, dtype=np.int64)
+    c_lo = np.full(n_lab, gw, dtype=np.int64)
+    c_hi = np.full(n_lab, -1, dtype=np.int64)
+    for k, sl in enumerate(find_objects(lab), start=1):
+        if sl is not None:
+            r_lo[k], r_hi[k], c_lo[k], c_hi[k] = sl[0].start, sl[0].stop - 1, sl[1].start, sl[1].stop - 1
+    c_cnt = c_share * cnt
+    best_score, sel_lab = -1.0, None
+    for seed in np.flatnonzero(big):
+        members = big & (np.abs(zmean - zmean[seed]) <= cfg.keep_depth_m) & (leak_r <= cfg.leak_max)
+        members[seed] = True
+        n_set = cnt[members].sum()
+        t_set = tot[members].sum()
+        leak = hits[members].sum() / t_set if t_set > 0 else 0.0
+        span_w = (c_hi[members].max() - c_lo[members].min() + 1) / gw
+        span = span_w * (r_hi[members].max() - r_lo[members].min() + 1) / gh
+        sc = (
+            n_set * (cfg.central_weight + c_cnt[members].sum() / n_set)
+            * np.exp(-(zmean[seed] - z_near) / cfg.near_scale_m)
+            * (1.0 - leak) ** cfg.leak_power * span ** cfg.span_power
+        )
+        if sc > best_score:
+            best_score, sel_lab = sc, members
     fg = sel_lab[lab_pt]
     if fg.sum() == 0:
         return pts[:0], s, 0.0
@@ -315,6 +491,66 @@ def _box_foreground(
             occ |= o
     n_occ = float(occ.sum())
     return pts[fg], s, n_occ / (n_occ + float(fg.sum()))
+
+
+def _region_leak(
+    depth: np.ndarray,
+    bounds: tuple[int, int, int, int],
+    s: int,
+    z: np.ndarray,
+    lab: np.ndarray,
+    n_lab: int,
+    cfg: ObjectPointsConfig,
+    plane: tuple[np.ndarray, float] | None,
+    K_crop: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per region (n_lab,): its cells next to the box's sides whose surface goes on outside, and
+    all its cells next to the sides (the leak share is their ratio).
+
+    The 2D box is the tight box of the object's visible pixels, so nothing of the object lies
+    outside it: a region whose depth continues smoothly across a side (same surface just outside)
+    is background, a neighbour or an occluder entering the box. Cells within ``leak_band_cells``
+    of a side are compared with the depth just outside it (``_outside_depths``), the step
+    threshold growing with the distance; sides on the image border give no evidence, and outside
+    depths on the support plane (the table under a cup) do not count as continuation.
+    """
+    gh, gw = lab.shape
+    outs = _outside_depths(depth, bounds, s, gh, gw, cfg.leak_gap_px)
+    x0, y0, _, _ = bounds
+    hits = np.zeros(n_lab)
+    tot = np.zeros(n_lab)
+    nb = max(1, cfg.leak_band_cells)
+    for side, zo in enumerate(outs):
+        if zo is None:
+            continue
+        for k in range(min(nb, gh if side < 2 else gw)):
+            if side == 0:
+                lab_k, z_k = lab[k], z[k]
+            elif side == 1:
+                lab_k, z_k = lab[gh - 1 - k], z[gh - 1 - k]
+            elif side == 2:
+                lab_k, z_k = lab[:, k], z[:, k]
+            else:
+                lab_k, z_k = lab[:, gw - 1 - k], z[:, gw - 1 - k]
+            m = lab_k > 0
+            if not np.any(m):
+                continue
+            dist = (k * s + cfg.leak_gap_px + 2) / max(s, 1)
+            thr = np.maximum(cfg.edge_abs_m, cfg.edge_rel * z_k) * np.sqrt(s * max(1.0, dist))
+            cont = np.isfinite(zo) & (np.abs(zo - z_k) <= thr)
+            if plane is not None and side == 1 and np.any(cont):
+                # The outside sample's 3D point: on the support plane is no continuation.
+                ii = np.arange(gw) * s + x0
+                jj = np.full(gw, bounds[3] - 1 + cfg.leak_gap_px + 1, dtype=np.float64)
+                Kf = K_crop.copy()
+                Kf[0, 2] += x0
+                Kf[1, 2] += y0
+                X = np.stack([(ii - Kf[0, 2]) / Kf[0, 0] * zo, (jj - Kf[1, 2]) / Kf[1, 1] * zo, zo], 1)
+                on_plane = np.abs(X @ plane[0] - plane[1]) < 2 * cfg.support_band_m
+                cont &= ~on_plane
+            hits += np.bincount(lab_k[m], weights=cont[m].astype(np.float64), minlength=n_lab)
+            tot += np.bincount(lab_k[m], minlength=n_lab)
+    return hits, tot
 
 
 # ----------------------------------------------------------------------------- main entry
@@ -388,12 +624,19 @@ def extract_object_points(
             flat = np.flatnonzero(region)
             region = np.zeros(region.shape, dtype=bool)
             region.flat[rng.choice(flat, cfg.max_points, replace=False)] = True
-        pts, _ = backproject_depth(D, Kc, mask=region)
+        if cfg.denoise_radius_px > 0:
+            rr, cc = np.nonzero(region)
+            Dn = D.astype(np.float64, copy=True)
+            Dn[rr, cc] = _denoised(D[rr, cc], window_median_depth(D, mc & np.isfinite(D) & (D > 0), rr, cc,
+                                                                   cfg.denoise_radius_px), cfg)
+            pts, _ = backproject_depth(Dn, Kc, mask=region)
+        else:
+            pts, _ = backproject_depth(D, Kc, mask=region)
         occ_ratio = _mask_occlusion(D, mc, pts[:, 2] if pts.size else np.zeros(0), others, cfg)
         scale = n_region / max(pts.shape[0], 1)
     else:
         source = "box"
-        pts, stride, occ_ratio = _box_foreground(D, Kc, cfg, rng, gravity, floor, others)
+        pts, stride, occ_ratio = _box_foreground(depth, (x0, y0, x1, y1), Kc, cfg, rng, gravity, floor, others)
         n_grid = pts.shape[0]
         if n_grid > cfg.max_points:
             pts = pts[np.sort(rng.choice(n_grid, cfg.max_points, replace=False))]
@@ -401,7 +644,7 @@ def extract_object_points(
 
     if pts.shape[0] < cfg.min_points:
         raise ValueError(f"too few points: {pts.shape[0]} valid {source} points < {cfg.min_points}")
-    keep = clean_points(pts, cfg, rng)
+    keep = clean_points(pts, cfg, rng, cfg.behind_extent_mask if source == "mask" else 0.0)
     pts = pts[keep]
     if pts.shape[0] < cfg.min_points:
         raise ValueError(f"too few points: {pts.shape[0]} cleaned {source} points < {cfg.min_points}")
@@ -412,6 +655,9 @@ def extract_object_points(
         n_points=int(round(pts.shape[0] * scale)),
         occlusion_ratio=float(np.clip(occ_ratio, 0.0, 1.0)),
         source=source,
+        box_xyxy=np.asarray(box_xyxy, dtype=np.float64).reshape(4).copy(),
+        K=K.copy(),
+        image_size=(W, H),
     )
 
 

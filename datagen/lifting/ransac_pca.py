@@ -13,11 +13,20 @@ in (x, z) times a vertical interval in y.
    the nearest rectangle edge, eps = inlier_m + inlier_rel x distance. Points on the visible
    faces lie on edges only at the right yaw, so one face (I-shape) or two (L-shape) suffice and
    the hidden faces need no points. The best is refined on a fine grid of ±refine_deg.
-3. A footprint side thinner than ``min_aspect`` of the other (only one face seen, no top) is grown
-   away from the camera to that share: the hidden depth is unknown, a flat box is surely wrong.
-4. Height: the vertical extent; when the floor plane is given and the bottom is within
+3. Height: the vertical extent; when the floor plane is given and the bottom is within
    ``floor_snap_m`` of it, the box reaches down to the floor (the bottom rows of an object are
    often cut by erosion, occlusion or the floor's own points being removed).
+4. The 2D box as a constraint (ours; when ``obj`` carries its view: box, K, image size): the far
+   footprint side along each axis the camera is outside of, and the bottom (not below the floor),
+   are hidden or often lost (a one-face view's depth, thin legs, a lamp's pole, the far edge of a
+   top seen at a grazing angle), so the points only bound them from inside. They grow by the least
+   amounts that make the projected box (clipped to the image) fill the 2D box: the summed gap of
+   the four edges beyond ``frustum_tol_px``, relative to the box's size, plus ``frustum_reg`` per
+   box extent of growth, minimised over a joint grid of the three growths and then per growth.
+   Growth never pushes the projection past the 2D box, so occluded objects stay conservative.
+5. A footprint side thinner than ``min_aspect`` of the other (only one face seen, no top) is grown
+   away from the camera to that share (the hidden depth is unknown, a flat box is surely wrong),
+   unless the 2D box bounds that side (growing it further would overshoot the box).
 
 The result is canonicalized (W <= L, yaw in [0, pi)).
 """
@@ -101,6 +110,109 @@ def footprint_box(
     return Rw.T @ center_w, dims, R
 
 
+def _projected_extents(
+    Rw: np.ndarray, theta: float, lo: np.ndarray, hi: np.ndarray, y_top: np.ndarray, y_bot: np.ndarray,
+    K: np.ndarray, near: float,
+) -> np.ndarray:
+    """2D boxes (G, 4) px of G upright boxes sharing a yaw, NaN where a corner is behind ``near``.
+
+    lo, hi (G, 2) footprint bounds along (u, v) m; y_top, y_bot (G,) m; gravity-aligned frame.
+    """
+    c, s = np.cos(theta), np.sin(theta)
+    u = np.stack([lo[:, 0], hi[:, 0]], 1)[:, :, None, None]  # (G, 2, 1, 1)
+    v = np.stack([lo[:, 1], hi[:, 1]], 1)[:, None, :, None]  # (G, 1, 2, 1)
+    y = np.stack([y_top, y_bot], 1)[:, None, None, :]  # (G, 1, 1, 2)
+    shape = (lo.shape[0], 2, 2, 2)
+    Xw = np.stack([np.broadcast_to(u * c - v * s, shape), np.broadcast_to(y, shape),
+                   np.broadcast_to(u * s + v * c, shape)], -1).reshape(-1, 8, 3)
+    X = Xw @ Rw  # world -> camera: x_cam = Rw.T x_w, row-vector form x_w @ Rw
+    z = X[..., 2]
+    ok = np.all(z >= near, axis=1)
+    zz = np.where(z >= near, z, 1.0)
+    px = (K[0, 0] * X[..., 0] + K[0, 1] * X[..., 1]) / zz + K[0, 2]
+    py = K[1, 1] * X[..., 1] / zz + K[1, 2]
+    out = np.stack([px.min(1), py.min(1), px.max(1), py.max(1)], 1)
+    return np.where(ok[:, None], out, np.nan)
+
+
+def _frustum_growth(
+    Rw: np.ndarray, theta: float, lo: np.ndarray, hi: np.ndarray, y_top: float, y_bot: float,
+    y_floor: float | None, box_xyxy: np.ndarray, K: np.ndarray, image_size: tuple[int, int], cfg: RansacPcaConfig,
+    grow_axes: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, float, float, np.ndarray]:
+    """Grow the hidden sides of a fitted box until its projection fills the 2D box.
+
+    The far footprint side along each axis whose slab the camera (u = v = 0) is outside of, and
+    the bottom (never below ``y_floor``), are hidden or often lost (thin legs, a pole, the far
+    edge of a top seen at a grazing angle): the points only bound them from inside. They grow by
+    the least amounts (e_u, e_v, e_bottom) >= 0 that minimise the summed gap between the
+    projected box (clipped to the image) and the 2D box, each edge's gap taken beyond
+    ``frustum_tol_px`` and divided by the box's width or height. A joint grid over the three,
+    then coordinate refinement. Returns (lo, hi, y_bot, edge loss before - after) and an array
+    with, per footprint axis, 1 where the 2D box bounds that side (growing it to the limit would
+    add edge loss), else 0.
+    """
+    W, H = image_size
+    rect = np.array([0.0, 0.0, W - 1.0, H - 1.0])
+    b = np.asarray(box_xyxy, dtype=np.float64)
+    b = np.concatenate([np.maximum(b[:2], rect[:2]), np.minimum(b[2:], rect[2:])])
+    scale = np.maximum(np.array([b[2] - b[0], b[3] - b[1]] * 2), 1.0)
+    size = hi - lo
+    ref = max(float(size.max()), y_bot - y_top, cfg.min_dim_m)
+    # Sign of growth per footprint axis: +1 grows hi, -1 grows lo, 0 (camera inside the slab) none.
+    sgn = np.where(lo > 0, 1.0, np.where(hi < 0, -1.0, 0.0))
+    if grow_axes is not None:
+        sgn = sgn * np.asarray(grow_axes, dtype=np.float64)
+    e_max = np.append(cfg.frustum_max_growth * ref * np.abs(sgn), 0.0)
+    if y_floor is not None:
+        e_max[2] = max(0.0, y_floor - y_bot)
+    else:
+        e_max[2] = cfg.frustum_max_growth * ref
+    near = 0.05
+
+    def edge_loss(E: np.ndarray) -> np.ndarray:
+        lo_g = np.where(sgn < 0, lo - E[:, :2], lo)
+        hi_g = np.where(sgn > 0, hi + E[:, :2], hi)
+        p = _projected_extents(Rw, theta, lo_g, hi_g, np.full(E.shape[0], y_top), y_bot + E[:, 2], K, near)
+        p = np.concatenate([np.maximum(p[:, :2], rect[:2]), np.minimum(p[:, 2:], rect[2:])], 1)
+        gap = np.maximum(np.abs(p - b) - cfg.frustum_tol_px, 0.0) / scale
+        return np.where(np.all(np.isfinite(p), 1), gap.sum(1), np.inf)
+
+    n = cfg.frustum_steps
+    t = np.linspace(0.0, 1.0, n) ** 2
+    ticks = [t * e for e in e_max]
+    E = np.stack(np.meshgrid(*ticks, indexing="ij"), -1).reshape(-1, 3)
+    reg = cfg.frustum_reg * (E / ref).sum(1)
+    L = edge_loss(E)
+    l0 = float(L[0])  # the grid's first row is no growth
+    if not np.isfinite(l0) or not np.any(np.isfinite(L)):
+        return lo, hi, y_bot, 0.0, np.zeros(2)
+    k = int(np.argmin(L + reg))
+    best = E[k].copy()
+    best_l = float(L[k])
+    # Coordinate refinement: in each pass every growth is tried on a finer grid around the best
+    # (one vectorised call), and the best single move is taken.
+    axes = np.flatnonzero(e_max > 0)
+    offs = np.linspace(-1.0, 1.0, n) / (n - 1)
+    for _ in range(4 if axes.size else 0):
+        cand = np.repeat(best[None], axes.size * n, 0)
+        for i, a in enumerate(axes):
+            cand[i * n:(i + 1) * n, a] = np.clip(best[a] + offs * e_max[a], 0.0, e_max[a])
+        la = edge_loss(cand)
+        tot = la + cfg.frustum_reg * (cand / ref).sum(1)
+        ka = int(np.argmin(tot))
+        if not tot[ka] < best_l + cfg.frustum_reg * (best / ref).sum() - 1e-9:
+            break
+        best, best_l = cand[ka].copy(), float(la[ka])
+    # Which footprint sides does the box bound? Growing one to its limit must add edge loss.
+    far = np.repeat(best[None], 2, 0)
+    far[[0, 1], [0, 1]] = e_max[:2]
+    bounded = ((edge_loss(far) > best_l + 1e-6) & (e_max[:2] > 0)).astype(np.float64)
+    lo = np.where(sgn < 0, lo - best[:2], lo)
+    hi = np.where(sgn > 0, hi + best[:2], hi)
+    return lo, hi, y_bot + best[2], l0 - best_l, bounded
+
+
 def fit_ransac_pca(
     obj: ObjectPoints,
     gravity: np.ndarray,
@@ -113,9 +225,10 @@ def fit_ransac_pca(
     obj.points (N, 3) m camera frame; gravity (3,) down in the camera frame; floor optional
     (normal_down (3,), offset m), the plane normal_down . x = offset in the camera frame.
     Diagnostics: inlier_share (points within eps of an edge), n_visible_faces (footprint edges
-    holding >= face_min_share of the edge inliers), floor_contact (1 when the bottom was snapped
-    to the floor), grown_thin_side (1 when the hidden depth was set by min_aspect),
-    yaw_minus_pca_deg, n_fit_points.
+    holding >= face_min_share of the edge inliers), floor_contact (1 when the bottom reaches the
+    floor), grown_thin_side (1 when the hidden depth was set by min_aspect), yaw_minus_pca_deg,
+    n_fit_points, frustum_gain (edge loss removed by step 4), frustum_grown_m (largest footprint
+    growth of step 4), frustum_bottom_m (how far step 4 moved the bottom down).
     """
     g = np.asarray(gravity, dtype=np.float64)
     g = g / np.linalg.norm(g)
@@ -162,12 +275,40 @@ def fit_ransac_pca(
     face_counts = np.bincount(nearest[inl], minlength=4)
     n_faces = int(np.sum(face_counts >= cfg.face_min_share * max(inl.sum(), 1)))
 
-    # Grow a too-thin side away from the camera (at the world origin, i.e. u = v = 0).
+    y = Pw[:, 1]
+    y_top, y_bot = float(np.quantile(y, q)), float(np.quantile(y, 1 - q))
+    contact = 0.0
+    y_floor = None
+    if floor is not None:
+        n_w = Rw @ np.asarray(floor[0], dtype=np.float64)
+        uc, vc = 0.5 * (lo + hi)
+        c, s = np.cos(theta), np.sin(theta)
+        xc, zc = uc * c - vc * s, uc * s + vc * c
+        if abs(n_w[1]) > 1e-6:
+            y_floor = (float(floor[1]) - n_w[0] * xc - n_w[2] * zc) / n_w[1]
+            if abs(y_floor - y_bot) <= cfg.floor_snap_m and y_floor > y_top:
+                y_bot, contact = y_floor, 1.0
+
+    # Hidden sides grown until the projection fills the 2D box (when the view is known).
+    frustum_gain, bounded = 0.0, np.zeros(2)
+    h_before = y_bot - y_top
+    size0 = hi - lo
+    if cfg.frustum_growth and obj.box_xyxy is not None and obj.K is not None and obj.image_size is not None:
+        lo, hi, y_bot, frustum_gain, bounded = _frustum_growth(
+            Rw, theta, lo, hi, y_top, y_bot, y_floor, obj.box_xyxy, obj.K, obj.image_size, cfg
+        )
+        if y_floor is not None and y_floor - y_bot <= 1e-6:
+            contact = 1.0
+    grown_fp = float(np.abs((hi - lo) - size0).max())
+    grown_bottom = float(max(0.0, (y_bot - y_top) - h_before))
+
+    # Grow a too-thin side away from the camera (at the world origin, i.e. u = v = 0), unless the
+    # 2D box bounds that side.
     grown = 0.0
     size = hi - lo
     thin = int(np.argmin(size))
     need = cfg.min_aspect * size[1 - thin]
-    if size[thin] < need:
+    if size[thin] < need and not bounded[thin]:
         grown = 1.0
         extra = need - size[thin]
         if lo[thin] > 0:
@@ -181,19 +322,6 @@ def fit_ransac_pca(
         if hi[k] - lo[k] < cfg.min_dim_m:
             mid = 0.5 * (hi[k] + lo[k])
             lo[k], hi[k] = mid - 0.5 * cfg.min_dim_m, mid + 0.5 * cfg.min_dim_m
-
-    y = Pw[:, 1]
-    y_top, y_bot = float(np.quantile(y, q)), float(np.quantile(y, 1 - q))
-    contact = 0.0
-    if floor is not None:
-        n_w = Rw @ np.asarray(floor[0], dtype=np.float64)
-        uc, vc = 0.5 * (lo + hi)
-        c, s = np.cos(theta), np.sin(theta)
-        xc, zc = uc * c - vc * s, uc * s + vc * c
-        if abs(n_w[1]) > 1e-6:
-            y_floor = (float(floor[1]) - n_w[0] * xc - n_w[2] * zc) / n_w[1]
-            if abs(y_floor - y_bot) <= cfg.floor_snap_m and y_floor > y_top:
-                y_bot, contact = y_floor, 1.0
     if y_bot - y_top < cfg.min_dim_m:
         mid = 0.5 * (y_bot + y_top)
         y_top, y_bot = mid - 0.5 * cfg.min_dim_m, mid + 0.5 * cfg.min_dim_m
@@ -207,5 +335,8 @@ def fit_ransac_pca(
         "grown_thin_side": grown,
         "yaw_minus_pca_deg": float(np.rad2deg(dyaw)),
         "n_fit_points": float(n),
+        "frustum_gain": float(frustum_gain),
+        "frustum_grown_m": grown_fp,
+        "frustum_bottom_m": grown_bottom,
     }
     return FitResult(center=center, dimensions=dims, R=R, diagnostics=diag)
