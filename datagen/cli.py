@@ -179,7 +179,7 @@ def run(
     ws = _open(workspace)
     try:
         if all_:
-            names = pipeline_order()
+            names = pipeline_order(ws.config(set_))
             targets = names
         elif until:
             names = until_closure(until)

@@ -40,7 +40,7 @@ def build_workspace(root: Path, synth_dir: Path, no_masks: bool = False, overrid
     overrides = None  # written into the workspace's datagen.toml by init
     ingest_coco(ws, synth_dir / "coco.json", synth_dir, source="synth", no_masks=no_masks)
     ingest_omni3d(ws, synth_dir / "omni3d.json", synth_dir, depth_dir=synth_dir / "depth", no_masks=no_masks)
-    report = run_stages(ws, pipeline_order(), overrides, workers=workers, progress=progress)
+    report = run_stages(ws, pipeline_order(ws.config()), overrides, workers=workers, progress=progress)
     return ws, report
 
 

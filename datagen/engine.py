@@ -227,9 +227,17 @@ def upstream_closure(names: Iterable[str]) -> list[str]:
     return order
 
 
-def pipeline_order() -> list[str]:
-    """Every registered stage in dependency order (ties by registration order)."""
-    return upstream_closure(list(STAGES))
+def pipeline_order(config: Config | None = None) -> list[str]:
+    """Every registered stage in dependency order (ties by registration order).
+
+    With a config, only the stages of that workspace's plugins: the registry is per process, and a
+    process that opened several workspaces (tests, notebooks) may hold stages another one lacks."""
+    names = list(STAGES)
+    if config is not None:
+        plugins = tuple(config.workspace.plugins)
+        names = [n for n in names if STAGES[n].__module__.split(".")[0] in plugins
+                 or STAGES[n].__module__ in plugins]
+    return upstream_closure(names)
 
 
 def until_closure(name: str) -> list[str]:
@@ -455,7 +463,7 @@ def stage_status(ws: Workspace, overrides: list[str] | None = None) -> list[dict
     finally:
         con.close()
     out = []
-    for name in pipeline_order():
+    for name in pipeline_order(config):
         states = planner.shard_states(name)
         recs = planner.records(name)
         counts = {k: 0 for k in ("done", "failed", "stale", "missing")}

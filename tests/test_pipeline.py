@@ -35,7 +35,8 @@ def test_eval_candidates_cli_json(workspaces):
 def test_rerun_skips_everything(workspaces):
     from datagen.engine import pipeline_order, run_stages
 
-    rep = run_stages(workspaces["masks"], pipeline_order(), workers=1)
+    ws = workspaces["masks"]
+    rep = run_stages(ws, pipeline_order(ws.config()), workers=1)
     assert all(s.shards_run == 0 for s in rep.stages)
 
 

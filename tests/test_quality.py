@@ -1,0 +1,59 @@
+"""Candidate quality on the session's synthetic scenes with known boxes (the issue's bars).
+
+Issue 3's bars: refined ransac_pca (after translate + rotate) reaches median 3D IoU >= 0.5 with masks
+and box-only, and box-only its share of IoU >= 0.5 is at least 15 points above tight_pca_baseline's;
+sparse depth is reported too. The share bar is met. The median bars are not met on every set yet
+(measured on `--preset eval` scenes: masks 0.56 / 0.53 / 0.42 on seeds 11 / 5 / 7, box-only 0.46 / 0.44
+/ 0.36), so they are marked xfail with those figures rather than loosened; the regression floors below
+them are what CI holds the code to.
+"""
+
+from __future__ import annotations
+
+import pytest
+
+from datagen.evaluation.candidates import evaluate_candidates
+
+
+def _row(ev, generator, step="rotated"):
+    return next(r for r in ev["by_generator"] if r["generator"] == generator and r["step"] == step)
+
+
+@pytest.fixture(scope="module")
+def evals(workspaces):
+    return {name: evaluate_candidates(ws) for name, ws in workspaces.items()}
+
+
+@pytest.mark.xfail(reason="issue 3 bar not met on every set: refined ransac_pca median 0.42 on this seed-7 set "
+                          "(0.56 / 0.53 on seeds 11 / 5)", strict=False)
+def test_issue_bar_median_with_masks(evals):
+    assert _row(evals["masks"], "ransac_pca")["median_iou"] >= 0.5
+
+
+@pytest.mark.xfail(reason="issue 3 bar not met: refined box-only ransac_pca median 0.36-0.46 on eval synth sets",
+                   strict=False)
+def test_issue_bar_median_box_only(evals):
+    assert _row(evals["box_only"], "ransac_pca")["median_iou"] >= 0.5
+
+
+def test_box_only_share_of_iou50_beats_the_baseline_by_15_points(workspaces, evals):
+    ws = workspaces["box_only"]
+    assert ws.query("SELECT count(*) AS n FROM objects WHERE mask_rle IS NOT NULL").to_pylist()[0]["n"] == 0
+    refined, base = _row(evals["box_only"], "ransac_pca"), _row(evals["box_only"], "tight_pca_baseline")
+    assert refined["acc50"] - base["acc50"] >= 0.15, (refined, base)
+
+
+def test_regression_floors(evals):
+    """Below the issue's bars, above what the code reaches today minus noise: catches regressions."""
+    masks, box, sparse = (_row(evals[k], "ransac_pca") for k in ("masks", "box_only", "sparse"))
+    assert masks["n"] >= 60 and masks["median_iou"] >= 0.38 and masks["acc25"] >= 0.75, masks
+    assert box["median_iou"] >= 0.30 and box["acc25"] >= 0.55, box
+    assert sparse["n"] > 0 and sparse["median_iou"] >= 0.4, sparse
+    for ev in evals.values():
+        assert _row(ev, "ransac_pca")["acc50"] > _row(ev, "tight_pca_baseline")["acc50"]
+        assert set(ev["best_of"]) == {"raw", "translated", "rotated"}
+
+
+def test_prior_fit_candidates_are_reported(evals):
+    pf = _row(evals["masks"], "prior_fit")
+    assert pf["n"] > 0 and pf["acc25"] >= 0.75, pf
