@@ -19,6 +19,7 @@ from datagen.ingest.masks import MaskError, segmentation_to_rle
 from datagen.ingest.pipeline import (
     AnnotationBuffer,
     ImageIndex,
+    image_and_category,
     iter_dicts,
     map_category_ids,
     read_categories,
@@ -106,23 +107,10 @@ def _coco_annotations(
             continue
         aid, sid = str(aid), str(sid)
         key = prefix + aid
-        wh = sizes.get(sid)
-        if wh is None:
-            if sid in skipped:
-                error(key, "image_skipped", f"annotation {aid} skipped because its image {sid} was skipped")
-            else:
-                error(
-                    key, "unknown_image", f"annotation {aid}: image id {sid} is not among the file's images"
-                )
+        found = image_and_category(rec, key, aid, sid, sizes, skipped, catmap, error)
+        if found is None:
             continue
-        cat = catmap.get(str(rec.get("category_id")))
-        if cat is None:
-            error(
-                key,
-                "unknown_category",
-                f"annotation {aid} (image {sid}): unknown category id {rec.get('category_id')}",
-            )
-            continue
+        wh, cat = found
         if type(bbox) is not list or len(bbox) != 4:
             if bbox is None:
                 malformed += 1

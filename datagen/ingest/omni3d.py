@@ -17,7 +17,14 @@ from datagen.ingest.depth_files import DepthError, check_depth, depth_scale_of, 
 from datagen.ingest.images import ImageRecord, check_image_file
 from datagen.ingest.jsonstream import JsonStream
 from datagen.ingest.masks import MaskError, segmentation_to_rle
-from datagen.ingest.pipeline import AnnotationBuffer, ImageIndex, iter_dicts, read_categories, stage_images
+from datagen.ingest.pipeline import (
+    AnnotationBuffer,
+    ImageIndex,
+    image_and_category,
+    iter_dicts,
+    read_categories,
+    stage_images,
+)
 from datagen.ingest.report import IngestFormatError, IngestReport, RssMonitor
 from datagen.ingest.transaction import Transaction
 from datagen.store import Workspace
@@ -171,23 +178,10 @@ def _omni_annotations(
             continue
         aid, sid = str(aid), str(sid)
         key = prefix + aid
-        wh = sizes.get(sid)
-        if wh is None:
-            if sid in skipped:
-                error(key, "image_skipped", f"annotation {aid} skipped because its image {sid} was skipped")
-            else:
-                error(
-                    key, "unknown_image", f"annotation {aid}: image id {sid} is not among the file's images"
-                )
+        found = image_and_category(rec, key, aid, sid, sizes, skipped, catmap, error)
+        if found is None:
             continue
-        cat = catmap.get(str(rec.get("category_id")))
-        if cat is None:
-            error(
-                key,
-                "unknown_category",
-                f"annotation {aid} (image {sid}): unknown category id {rec.get('category_id')}",
-            )
-            continue
+        wh, cat = found
         box = _box2d(rec)
         if box is None:
             error(

@@ -272,3 +272,21 @@ class AnnotationBuffer:
         )
         self.txn.stage("annotations", table.cast(STAGED_ANNOTATIONS))
         self.added += int(keep.sum())
+
+
+def image_and_category(rec: dict, key: str, aid: str, sid: str, sizes: dict, skipped: set, catmap: dict[str, str],
+                       error) -> tuple[tuple[int, int], str] | None:
+    """The (width, height) of an annotation's image and its vocabulary category, or None after recording
+    why not (its image was skipped, is not in the file, or its category id is unknown)."""
+    wh = sizes.get(sid)
+    if wh is None:
+        if sid in skipped:
+            error(key, "image_skipped", f"annotation {aid} skipped because its image {sid} was skipped")
+        else:
+            error(key, "unknown_image", f"annotation {aid}: image id {sid} is not among the file's images")
+        return None
+    cat = catmap.get(str(rec.get("category_id")))
+    if cat is None:
+        error(key, "unknown_category", f"annotation {aid} (image {sid}): unknown category id {rec.get('category_id')}")
+        return None
+    return wh, cat
