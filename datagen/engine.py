@@ -23,7 +23,7 @@ import hashlib
 import json
 import time
 import traceback
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
@@ -33,7 +33,7 @@ from pydantic import BaseModel
 
 from datagen.config import Config
 from datagen.store import Workspace, shard_part_name
-from schemas import TABLES, ErrorRow, Row, StageRunRow, arrow_schema, rows_to_table
+from schemas import TABLES, ErrorRow, Row, StageRunRow, rows_to_table
 
 STAGES: dict[str, type[Stage]] = {}
 TABLE_SHARD = -1
@@ -478,15 +478,3 @@ def stage_status(ws: Workspace, overrides: list[str] | None = None) -> list[dict
             "errors": int(err_counts.get(name, 0)),
         })
     return out
-
-
-def iter_groups(table: pa.Table, key: str) -> Iterator[tuple[Any, list[dict]]]:
-    """Rows of ``table`` grouped by column ``key`` (as dicts), in first-seen order."""
-    groups: dict[Any, list[dict]] = {}
-    for r in table.to_pylist():
-        groups.setdefault(r[key], []).append(r)
-    yield from groups.items()
-
-
-def empty_like(model: type[Row]) -> pa.Table:
-    return arrow_schema(model).empty_table()

@@ -17,7 +17,6 @@ from __future__ import annotations
 import hashlib
 import os
 import re
-import shutil
 import uuid
 from collections.abc import Iterable
 from pathlib import Path
@@ -292,7 +291,3 @@ def _atomic_write_text(path: Path, text: str, tmp_dir: Path) -> None:
 def safe_name(s: str) -> str:
     """A string usable as a file name (ids contain ':' and '/')."""
     return re.sub(r"[^A-Za-z0-9._-]+", "_", s)
-
-
-def copy_tree(src: Path, dst: Path) -> None:
-    shutil.copytree(src, dst, dirs_exist_ok=True)
