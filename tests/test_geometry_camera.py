@@ -191,3 +191,16 @@ def test_default_intrinsics() -> None:
     Kd = default_intrinsics(640, 480)
     np.testing.assert_allclose(Kd, [[640, 0, 319.5], [0, 640, 239.5], [0, 0, 1]])
     assert default_intrinsics(300, 1000)[0, 0] == 1000
+
+
+def test_corners_to_xyxy_matches_project_boxes_in_front_and_is_nan_behind():
+    from datagen.geometry.boxes import box_corners, rot_y
+    from datagen.geometry.camera import corners_to_xyxy, project_boxes
+
+    K = np.array([[500.0, 0, 319.5], [0, 500.0, 239.5], [0, 0, 1]])
+    center = np.array([[0.3, 0.1, 4.0], [0.0, 0.0, 0.2]])
+    dims = np.array([[1.0, 0.8, 1.5], [1.0, 1.0, 1.0]])
+    R = rot_y(np.array([0.4, 0.0]))
+    got = corners_to_xyxy(box_corners(center, dims, R), K)
+    np.testing.assert_allclose(got[0], project_boxes(center[:1], dims[:1], R[:1], K, None).unclipped_xyxy[0])
+    assert np.all(np.isnan(got[1]))  # a corner nearer than 5 cm

@@ -19,6 +19,7 @@ import numpy as np
 from datagen.geometry.boxes import BOX_EDGES, box_corners
 
 __all__ = [
+    "corners_to_xyxy",
     "ProjectedBoxes",
     "backproject_depth",
     "clip_boxes_xyxy",
@@ -43,6 +44,19 @@ def project_points(points_cam: np.ndarray, K: np.ndarray) -> np.ndarray:
     uvw = np.einsum("...ij,...j->...i", K, p)
     with np.errstate(divide="ignore", invalid="ignore"):
         return uvw[..., :2] / uvw[..., 2:3]
+
+
+def corners_to_xyxy(corners_cam: np.ndarray, K: np.ndarray, near: float = 0.05) -> np.ndarray:
+    """2D bounds of projected corner sets, for boxes wholly in front of the camera.
+
+    corners_cam (..., 8, 3) m in the camera frame; K (3, 3) -> (..., 4) XYXY px, NaN where any corner
+    is nearer than ``near`` m (no near-plane clipping: :func:`project_boxes` does that, slower).
+    """
+    X = np.asarray(corners_cam, dtype=np.float64)
+    ok = np.all(X[..., 2] >= near, axis=-1)
+    uv = project_points(np.where(ok[..., None, None], X, 1.0), K)
+    out = np.concatenate([uv.min(axis=-2), uv.max(axis=-2)], -1)
+    return np.where(ok[..., None], out, np.nan)
 
 
 def backproject_depth(

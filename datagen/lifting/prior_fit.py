@@ -44,6 +44,7 @@ from typing import Any
 
 import numpy as np
 
+from datagen.geometry.camera import corners_to_xyxy
 from datagen.geometry.gravity import gravity_aligned_frame
 from datagen.lifting.object_points import ObjectPoints
 from datagen.lifting.prior_fit_config import PriorFitConfig
@@ -174,14 +175,7 @@ def _projected_xyxy(lo: np.ndarray, hi: np.ndarray, theta: float, Rw: np.ndarray
     C = np.where(sel[None], hi[:, None, :], lo[:, None, :])  # (M, 8, 3) box frame
     c, s = np.cos(theta), np.sin(theta)
     Xw = np.stack([C[..., 0] * c - C[..., 2] * s, C[..., 1], C[..., 0] * s + C[..., 2] * c], -1)
-    X = Xw @ Rw  # world -> camera: x_cam = Rw.T x_w, in row-vector form x_w @ Rw
-    z = X[..., 2]
-    ok = np.all(z >= near, axis=1)
-    zz = np.where(z >= near, z, 1.0)
-    px = (K[0, 0] * X[..., 0] + K[0, 1] * X[..., 1]) / zz + K[0, 2]
-    py = K[1, 1] * X[..., 1] / zz + K[1, 2]
-    out = np.stack([px.min(1), py.min(1), px.max(1), py.max(1)], 1)
-    return np.where(ok[:, None], out, np.nan)
+    return corners_to_xyxy(Xw @ Rw, K, near)  # world -> camera: x_cam = Rw.T x_w, row-vector form x_w @ Rw
 
 
 def _box_terms(proj: np.ndarray, box: np.ndarray, rect: np.ndarray | None, tol: float) -> tuple[np.ndarray, ...]:

@@ -38,6 +38,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from datagen.geometry.boxes import canonicalize
+from datagen.geometry.camera import corners_to_xyxy
 from datagen.geometry.gravity import gravity_aligned_frame, upright_rotation
 from datagen.lifting.config import RansacPcaConfig
 from datagen.lifting.object_points import ObjectPoints
@@ -125,14 +126,7 @@ def _projected_extents(
     shape = (lo.shape[0], 2, 2, 2)
     Xw = np.stack([np.broadcast_to(u * c - v * s, shape), np.broadcast_to(y, shape),
                    np.broadcast_to(u * s + v * c, shape)], -1).reshape(-1, 8, 3)
-    X = Xw @ Rw  # world -> camera: x_cam = Rw.T x_w, row-vector form x_w @ Rw
-    z = X[..., 2]
-    ok = np.all(z >= near, axis=1)
-    zz = np.where(z >= near, z, 1.0)
-    px = (K[0, 0] * X[..., 0] + K[0, 1] * X[..., 1]) / zz + K[0, 2]
-    py = K[1, 1] * X[..., 1] / zz + K[1, 2]
-    out = np.stack([px.min(1), py.min(1), px.max(1), py.max(1)], 1)
-    return np.where(ok[:, None], out, np.nan)
+    return corners_to_xyxy(Xw @ Rw, K, near)  # world -> camera: x_cam = Rw.T x_w, row-vector form x_w @ Rw
 
 
 def _frustum_growth(
