@@ -188,10 +188,10 @@ class Planner:
         t = self.ws.read("stage_runs", "stage = ?", [stage_name])
         return {r["shard"]: r for r in t.to_pylist()}
 
-    def shard_states(self, stage_name: str) -> dict[int, str]:
+    def shard_states(self, stage_name: str, recs: dict[int, dict] | None = None) -> dict[int, str]:
         """shard -> done | stale | failed | missing."""
         stage = get_stage(stage_name)
-        recs = self.records(stage_name)
+        recs = self.records(stage_name) if recs is None else recs
         shards = [TABLE_SHARD] if stage.kind == "table" else self.shards
         out = {}
         for s in shards:
@@ -464,8 +464,8 @@ def stage_status(ws: Workspace, overrides: list[str] | None = None) -> list[dict
         con.close()
     out = []
     for name in pipeline_order(config):
-        states = planner.shard_states(name)
         recs = planner.records(name)
+        states = planner.shard_states(name, recs)
         counts = {k: 0 for k in ("done", "failed", "stale", "missing")}
         for st in states.values():
             counts[st] += 1
