@@ -314,3 +314,56 @@ def test_frustum_growth_never_overshoots_the_2d_box() -> None:
     fit = fit_ransac_pca(_viewed(P, center, dims, R), g, RansacPcaConfig(), np.random.default_rng(0))
     assert fit.diagnostics["grown_thin_side"] == 0.0
     assert fit.dimensions[0] == pytest.approx(0.2, abs=0.05)
+
+
+# ----------------------------------------------------------------------------- round objects
+
+
+def _cylinder_near_side(center: np.ndarray, radius: float, height: float, n: int, noise_m: float,
+                        rng: np.random.Generator) -> np.ndarray:
+    """Points on the camera-facing half of an upright cylinder (gravity = +y), camera at the origin."""
+    toward_cam = np.arctan2(-center[2], -center[0])
+    a = toward_cam + rng.uniform(-0.5 * np.pi, 0.5 * np.pi, n)
+    y = center[1] + rng.uniform(-0.5, 0.5, n) * height
+    p = np.column_stack([center[0] + radius * np.cos(a), y, center[2] + radius * np.sin(a)])
+    return p + rng.normal(0.0, noise_m, p.shape)
+
+
+@pytest.mark.parametrize("radius", [0.06, 0.2, 0.35])
+def test_round_object_gets_the_circle_square_not_the_visible_half(radius: float) -> None:
+    """A can seen from the side shows a half-cylinder: a rectangle edge fits none of it, the circle
+    recovers the full 2r x 2r footprint (and beats the rectangle fit with round_fit off)."""
+    rng = np.random.default_rng(int(radius * 100))
+    g = np.array([0.0, 1.0, 0.0])
+    center = np.array([0.4, 0.7, 3.0])
+    dims = np.array([2 * radius, 0.5, 2 * radius])
+    P = _cylinder_near_side(center, radius, 0.5, 900, 0.002, rng)
+    R = upright_rotation(g, 0.0)
+    fit = fit_ransac_pca(_viewed(P, center, dims, R), g, RansacPcaConfig(), np.random.default_rng(0))
+    rect = fit_ransac_pca(_viewed(P, center, dims, R), g, RansacPcaConfig(round_fit=False), np.random.default_rng(0))
+    assert fit.diagnostics["round"] == 1.0
+    np.testing.assert_allclose(fit.dimensions[[0, 2]], 2 * radius, rtol=0.12)
+    foot = np.array([fit.center[0], fit.center[2]])
+    assert np.linalg.norm(foot - center[[0, 2]]) < 0.15 * radius + 0.01
+    # A cylinder's box has no preferred yaw: each fit is scored against the GT turned to its own yaw.
+    ious = [iou_3d(f.center[None], f.dimensions[None], f.R[None], center[None], dims[None], f.R[None])[0]
+            for f in (fit, rect)]
+    assert rect.diagnostics["round"] == 0.0 and ious[0] > 0.75 and ious[0] > ious[1] + 0.05, ious
+
+
+def test_boxes_stay_rectangles_and_a_circle_wider_than_the_2d_box_is_refused() -> None:
+    rng = np.random.default_rng(3)
+    g = np.array([0.0, 1.0, 0.0])
+    dims = np.array([0.6, 0.8, 1.2])
+    center = np.array([0.3, 0.9, 3.5])
+    R = upright_rotation(g, 0.6)
+    P = _box_face_points(dims, 0.6, g, center, _visible_faces(R, center), 500, 0.004, rng)
+    fit = fit_ransac_pca(_viewed(P, center, dims, R), g, RansacPcaConfig(), np.random.default_rng(0))
+    assert fit.diagnostics["round"] == 0.0
+    # A real arc of radius 0.3 m, but the 2D box says the object is only ~0.2 m wide.
+    cyl_c = np.array([0.0, 0.7, 3.0])
+    P = _cylinder_near_side(cyl_c, 0.3, 0.5, 900, 0.002, np.random.default_rng(4))
+    narrow = _viewed(P, cyl_c, np.array([0.2, 0.5, 0.2]), upright_rotation(g, 0.0))
+    fit = fit_ransac_pca(narrow, g, RansacPcaConfig(), np.random.default_rng(0))
+    loose = fit_ransac_pca(narrow, g, RansacPcaConfig(round_max_width_ratio=10.0), np.random.default_rng(0))
+    assert fit.diagnostics["round"] == 0.0 and loose.diagnostics["round"] == 1.0

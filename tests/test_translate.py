@@ -213,3 +213,24 @@ def test_percentile_scaling_rescues_a_candidate_at_the_wrong_depth() -> None:
 def test_every_config_field_is_described(model: type) -> None:
     for name, f in model.model_fields.items():
         assert f.description, name
+
+
+def test_faces_to_cloud_tightness_keeps_an_open_shelf_where_points_to_faces_pulls_it_back() -> None:
+    """A shelf seen from the front: its frame on the front face, most points on its boards, which
+    run from the front to the back. Measuring points against the visible faces counts the boards'
+    depth as misfit and pulls the box back onto them; measuring the faces against the cloud's
+    extremes keeps the GT centre."""
+    rng = np.random.default_rng(4)
+    c, d, R = np.array([0.2, 0.3, 4.0]), np.array([0.4, 1.0, 1.2]), rot_y(0.0)
+    h = 0.5 * local_extents(d)
+    front = rng.uniform(-1, 1, (300, 3)) * h
+    front[:, 2] = -h[2]
+    back = rng.uniform(-1, 1, (700, 3)) * h
+    back[:, 1] = rng.choice([-0.25, 0.1, 0.45], 700)  # three boards (y down, box coordinates)
+    pts = np.concatenate([front, back]) @ R.T + c + rng.normal(0.0, 0.003, (1000, 3))
+    anchors = pts[rng.choice(len(pts), 256, replace=False)]
+    box2d = project_boxes(c[None], d[None], R[None], K, IMG).clipped_xyxy[0]
+    faces = optimize_translation(c, d, R, anchors, pts, box2d, K, IMG, TranslateConfig())
+    points = optimize_translation(c, d, R, anchors, pts, box2d, K, IMG, TranslateConfig(tightness="points_to_faces"))
+    assert np.linalg.norm(faces.center - c) < 0.01
+    assert points.center[2] - c[2] > 0.02

@@ -153,6 +153,28 @@ class RansacPcaConfig(BaseModel):
     floor_snap_m: float = Field(
         0.08, ge=0.0, description="bottom within this distance (m) of the floor plane: the box extends to the floor"
     )
+    round_fit: bool = Field(
+        True, description="(ours) also fit a circle to the footprint; a round object gets the circle's square"
+    )
+    round_hypotheses: int = Field(64, gt=0, description="(ours) RANSAC circle hypotheses from point triplets")
+    round_eps_rel: float = Field(
+        0.08, gt=0.0,
+        description="(ours) circle vs rectangle are scored with eps = min(inlier eps, this share of the footprint)",
+    )
+    round_score_ratio: float = Field(
+        1.15, ge=1.0, description="(ours) the circle wins when its edge score beats the rectangle's by this factor"
+    )
+    round_min_span_deg: float = Field(
+        70.0, ge=0.0, le=360.0, description="(ours) the circle's inliers must cover this arc, degrees"
+    )
+    round_max_width_ratio: float = Field(
+        1.15, ge=1.0,
+        description="(ours) the circle's projected silhouette is at most this multiple of the 2D box's width",
+    )
+    round_max_diameter_ratio: float = Field(
+        1.6, ge=1.0,
+        description="(ours) the circle's diameter is at most this multiple of the points' footprint extent",
+    )
 
 
 class BaselineConfig(BaseModel):

@@ -13,6 +13,12 @@ in (x, z) times a vertical interval in y.
    the nearest rectangle edge, eps = inlier_m + inlier_rel x distance. Points on the visible
    faces lie on edges only at the right yaw, so one face (I-shape) or two (L-shape) suffice and
    the hidden faces need no points. The best is refined on a fine grid of ±refine_deg.
+2b. Round objects (ours): a RANSAC circle (circumcircles of point triplets, Gauss-Newton refined)
+   is fitted to the same coordinates. When it explains them ``round_score_ratio`` better than the
+   rectangle (both scored with an eps no larger than ``round_eps_rel`` of the footprint), its
+   inliers cover ``round_min_span_deg`` of arc, its centre lies beyond the arc from the camera and
+   the cylinder would not look wider than the 2D box, the footprint is the circle's 2r x 2r square:
+   a can or a lamp shade shows only its near half, which no rectangle edge completes.
 3. Height: the vertical extent; when the floor plane is given and the bottom is within
    ``floor_snap_m`` of it, the box reaches down to the floor (the bottom rows of an object are
    often cut by erosion, occlusion or the floor's own points being removed).
@@ -43,7 +49,7 @@ from datagen.geometry.gravity import gravity_aligned_frame, upright_rotation
 from datagen.lifting.config import RansacPcaConfig
 from datagen.lifting.object_points import ObjectPoints
 
-__all__ = ["FitResult", "fit_ransac_pca", "footprint_box", "rectangle_fit_scores"]
+__all__ = ["FitResult", "fit_footprint_circle", "fit_ransac_pca", "footprint_box", "rectangle_fit_scores"]
 
 
 @dataclass
@@ -88,6 +94,79 @@ def rectangle_fit_scores(xz: np.ndarray, theta: np.ndarray, eps: float, q: float
         np.minimum(np.abs(v - vlo[:, None]), np.abs(vhi[:, None] - v)),
     )
     return np.clip(1.0 - e / eps, 0.0, None).sum(axis=1)
+
+
+def fit_footprint_circle(
+    xz: np.ndarray, eps: float, rng: np.random.Generator, n_hypotheses: int, max_radius: float
+) -> tuple[np.ndarray, float, float, float] | None:
+    """RANSAC circle through the horizontal coordinates of a round object's visible surface.
+
+    xz (N, 2) m; eps m the inlier band; hypotheses are the circumcircles of random point triplets
+    with radius <= max_radius m, scored like rectangles (sum over points of max(0, 1 - e / eps),
+    e = | |p - c| - r |); the best is refined by Gauss-Newton on the geometric residuals of its
+    inliers. Returns (centre (2,) m, radius m, score, angular span of the inliers in degrees) or
+    None when no triplet gives a circle.
+    """
+    n = xz.shape[0]
+    if n < 5:
+        return None
+    idx = rng.integers(0, n, size=(3, 2 * n_hypotheses))
+    a, b, c = xz[idx[0]], xz[idx[1]], xz[idx[2]]
+    d = 2.0 * (a[:, 0] * (b[:, 1] - c[:, 1]) + b[:, 0] * (c[:, 1] - a[:, 1]) + c[:, 0] * (a[:, 1] - b[:, 1]))
+    ok = np.abs(d) > 1e-12
+    a, b, c, d = a[ok], b[ok], c[ok], d[ok]
+    na, nb, nc = (a * a).sum(1), (b * b).sum(1), (c * c).sum(1)
+    cen = np.stack([na * (b[:, 1] - c[:, 1]) + nb * (c[:, 1] - a[:, 1]) + nc * (a[:, 1] - b[:, 1]),
+                    na * (c[:, 0] - b[:, 0]) + nb * (a[:, 0] - c[:, 0]) + nc * (b[:, 0] - a[:, 0])], 1) / d[:, None]
+    r = np.linalg.norm(a - cen, axis=1)
+    keep = r <= max_radius
+    cen, r = cen[keep][:n_hypotheses], r[keep][:n_hypotheses]
+    if r.size == 0:
+        return None
+    res = np.abs(np.linalg.norm(xz[None] - cen[:, None], axis=2) - r[:, None])  # (M, N)
+    scores = np.clip(1.0 - res / eps, 0.0, None).sum(1)
+    k = int(np.argmax(scores))
+    c0, r0 = cen[k].copy(), float(r[k])
+    inl = res[k] < eps
+    for _ in range(5):  # Gauss-Newton on e_i = |p_i - c| - r over the inliers
+        dv = xz[inl] - c0
+        dist = np.maximum(np.linalg.norm(dv, axis=1), 1e-12)
+        J = np.column_stack([-dv / dist[:, None], -np.ones(dist.size)])
+        step, *_ = np.linalg.lstsq(J, -(dist - r0), rcond=None)
+        c0, r0 = c0 + step[:2], r0 + float(step[2])
+    if not (np.all(np.isfinite(c0)) and 0.0 < r0 <= max_radius):
+        c0, r0 = cen[k].copy(), float(r[k])
+    e = np.abs(np.linalg.norm(xz - c0, axis=1) - r0)
+    score = float(np.clip(1.0 - e / eps, 0.0, None).sum())
+    ang = np.sort(np.arctan2(*(xz[e < eps] - c0).T[::-1]))
+    if ang.size < 2:
+        return c0, r0, score, 0.0
+    gaps = np.diff(np.r_[ang, ang[0] + 2.0 * np.pi])
+    return c0, r0, score, float(np.degrees(2.0 * np.pi - gaps.max()))
+
+
+def _circle_fits_2d_box(
+    Rw: np.ndarray, center_xz: np.ndarray, radius: float, y: float, obj: ObjectPoints, cfg: RansacPcaConfig
+) -> bool:
+    """Whether a vertical cylinder of that radius would look no wider than the object's 2D box.
+
+    Background points on an arc-like spread (box-only masks) can fit a large circle; its silhouette
+    (the circle at height y, gravity-aligned frame, projected and clipped to the image) must not be
+    wider than ``round_max_width_ratio`` times the 2D box plus ``frustum_tol_px``. True when the
+    view (box, K, image size) is unknown.
+    """
+    if obj.box_xyxy is None or obj.K is None or obj.image_size is None:
+        return True
+    a = np.linspace(0.0, 2.0 * np.pi, 48, endpoint=False)
+    ring = np.column_stack([center_xz[0] + radius * np.cos(a), np.full(a.size, y), center_xz[1] + radius * np.sin(a)])
+    pc = ring @ Rw  # world -> camera (row-vector form of Rw.T x_w)
+    if np.any(pc[:, 2] <= 0.05):
+        return False
+    u = obj.K[0, 0] * pc[:, 0] / pc[:, 2] + obj.K[0, 2]
+    u0, u1 = max(float(u.min()), 0.0), min(float(u.max()), obj.image_size[0] - 1.0)
+    b = np.asarray(obj.box_xyxy, dtype=np.float64)
+    bw = min(b[2], obj.image_size[0] - 1.0) - max(b[0], 0.0)
+    return (u1 - u0) <= cfg.round_max_width_ratio * bw + cfg.frustum_tol_px
 
 
 def footprint_box(
@@ -222,7 +301,8 @@ def fit_ransac_pca(
     holding >= face_min_share of the edge inliers), floor_contact (1 when the bottom reaches the
     floor), grown_thin_side (1 when the hidden depth was set by min_aspect), yaw_minus_pca_deg,
     n_fit_points, frustum_gain (edge loss removed by step 4), frustum_grown_m (largest footprint
-    growth of step 4), frustum_bottom_m (how far step 4 moved the bottom down).
+    growth of step 4), frustum_bottom_m (how far step 4 moved the bottom down), round (1 when the
+    circle's square was taken, step 2b), circle_vs_rectangle (their score ratio).
     """
     g = np.asarray(gravity, dtype=np.float64)
     g = g / np.linalg.norm(g)
@@ -271,6 +351,26 @@ def fit_ransac_pca(
 
     y = Pw[:, 1]
     y_top, y_bot = float(np.quantile(y, q)), float(np.quantile(y, 1 - q))
+    # A round object (can, cup, pot, lamp shade) shows an arc, which no rectangle edge fits: when a
+    # circle explains the footprint clearly better, the footprint is the circle's square.
+    is_round, circle_ratio = 0.0, 0.0
+    if cfg.round_fit:
+        extent_fp = float(np.max(hi - lo))
+        eps_c = min(eps, cfg.round_eps_rel * extent_fp)
+        circ = fit_footprint_circle(xz, eps_c, rng, cfg.round_hypotheses,
+                                    0.5 * cfg.round_max_diameter_ratio * extent_fp)
+        if circ is not None:
+            cen, rad, c_score, span = circ
+            r_score = float(rectangle_fit_scores(xz, np.array([theta]), eps_c, q)[0])
+            circle_ratio = c_score / max(r_score, 1e-9)
+            # The visible arc is the near side: the centre lies beyond the points from the camera.
+            beyond = np.hypot(*cen) > float(np.median(np.hypot(xz[:, 0], xz[:, 1])))
+            if (circle_ratio >= cfg.round_score_ratio and span >= cfg.round_min_span_deg and beyond
+                    and _circle_fits_2d_box(Rw, cen, rad, 0.5 * (y_top + y_bot), obj, cfg)):
+                cu, cv = (_rotate_uv(cen[None], np.array([theta]))[i][0, 0] for i in range(2))
+                lo, hi = np.array([cu - rad, cv - rad]), np.array([cu + rad, cv + rad])
+                is_round = 1.0
+
     contact = 0.0
     y_floor = None
     if floor is not None:
@@ -332,5 +432,7 @@ def fit_ransac_pca(
         "frustum_gain": float(frustum_gain),
         "frustum_grown_m": grown_fp,
         "frustum_bottom_m": grown_bottom,
+        "round": is_round,
+        "circle_vs_rectangle": float(circle_ratio),
     }
     return FitResult(center=center, dimensions=dims, R=R, diagnostics=diag)

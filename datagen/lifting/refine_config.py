@@ -25,7 +25,15 @@ class TranslateConfig(BaseModel):
         0.02, ge=0.0, description="metres an anchor may lie outside the box before L_in counts it"
     )
     tightness_buffer_m: float = Field(
-        0.1, ge=0.0, description="metres a point may lie from the nearest visible face before L_tight counts it"
+        0.1, ge=0.0, description="metres a visible face may lie from the point cloud before L_tight counts it"
+    )
+    tightness: Literal["faces_to_cloud", "points_to_faces"] = Field(
+        "faces_to_cloud",
+        description="(our reading) faces_to_cloud: each visible face's gap to the cloud's extreme towards it; "
+        "points_to_faces: each point's distance to the nearest visible face (pulls boxes onto inner surfaces)",
+    )
+    tightness_quantile: float = Field(
+        0.02, ge=0.0, lt=0.5, description="(ours) faces_to_cloud: the cloud's extremes are these quantiles per axis"
     )
     robust_scale_rel: float = Field(
         0.1,
@@ -113,4 +121,6 @@ class RotateConfig(BaseModel):
     retranslate: Literal["none", "lbfgs"] = Field(
         "lbfgs", description="(ours) re-optimise the centre (L-BFGS-B, no grid) at the chosen yaw"
     )
-    retranslate_max_iter: int = Field(5, ge=0, description="(ours) L-BFGS-B iterations of that re-optimisation")
+    retranslate_max_iter: int = Field(
+        20, ge=0, description="(ours) L-BFGS-B iterations of that re-optimisation (5 left a 9 cm error in tests)"
+    )

@@ -18,18 +18,23 @@ mask cannot drag the box far.
   anchor a lies outside the box inflated by ``inclusion_buffer_m`` (0.02 m) on every side
   (0 inside); computed per local axis as ||max(|q| - (h + b_in), 0)|| with q the anchor in box
   coordinates and h the half extents.
-- L_tight (tightness): mean over object points of phi(max(d_p - b_t, 0)), with d_p the distance
-  from point p to the nearest *visible* face (a face whose outward side faces the camera) as a
-  rectangle, and b_t = ``tightness_buffer_m`` (0.1 m). Visible faces only, because the points are
-  the depth map's view of the object: they lie on its camera-facing surface, so measuring them
-  against the back faces would reward a box that sits in front of them. A centre with the camera
-  inside the box has no visible face and gets L_tight = 1.
+- L_tight (tightness, "box faces should be close to the point cloud"): our reading
+  (``tightness = "faces_to_cloud"``, the default) is, per *visible* face (its outward side faces
+  the camera), the gap between the face and the cloud's extreme towards it (the
+  ``tightness_quantile`` / 1 - quantile of the points' coordinates along the face's axis), as
+  phi(max(|gap| - b_t, 0)) with b_t = ``tightness_buffer_m`` (0.1 m), averaged over the visible
+  faces. Visible faces only, because the points are the depth map's view of the object. A centre
+  with the camera inside the box has no visible face and gets L_tight = 1. The alternative
+  ``points_to_faces`` (mean over points of phi(max(d_p - b_t, 0)), d_p the distance to the nearest
+  visible face) also counts the inner surfaces of open objects (a shelf's boards and back, a
+  chair's seat behind its legs) and so pulls such boxes back onto them: on the synthetic eval set
+  it cost shelves up to 0.3 of 3D IoU.
 - L2D = 1 - GIoU(projected box, 2D box), the projection clipped to the image when an image size
   is given (the annotation of a truncated object is clipped too); 2 where the box does not
   project into the image.
 
 With points on the front surface and the paper's buffers, L3D is flat in a slab about 0.12 m
-deep (anchors up to 0.02 m outside, points up to 0.1 m from a face) and L2D picks the depth
+deep (anchors up to 0.02 m outside, faces up to 0.1 m from the cloud) and L2D picks the depth
 inside it; the buffers therefore decide how far the points may overrule the 2D box.
 
 Search: a 5 x 5 x 5 grid of centres spanning +-grid_scale * extent / 2 about the start along each
@@ -140,6 +145,47 @@ def _projected_xyxy(
     ).clipped_xyxy
 
 
+def _cloud_extremes(pq: np.ndarray, q: float) -> np.ndarray:
+    """Robust extremes of the points along each box axis: (2, 3, G) = the q and 1 - q quantiles.
+
+    pq (3, G, P): points in box coordinates without the centre (as from :func:`_local`).
+    """
+    return np.quantile(pq, [q, 1.0 - q], axis=-1)
+
+
+def _face_gap_phi(
+    lo: np.ndarray | float, hi: np.ndarray | float, cl: np.ndarray, h: float, tau2: float, cfg: TranslateConfig
+) -> tuple[np.ndarray, np.ndarray]:
+    """phi of the gap between one axis' visible face and the cloud's extreme on that side.
+
+    lo, hi: the cloud's robust extremes along the axis (box coordinates without the centre, m);
+    cl (...,) the centres' coordinate on the axis, h its half extent. The camera, at -cl, sees the
+    + face when cl < -h and the - face when cl > h; the face then lies h from the centre and the
+    cloud's extreme towards it lies at hi - cl (or cl - lo) from the centre. Returns
+    (phi(max(|gap| - b_t, 0)) where the face is visible else 0, visibility as 0/1), both (...,).
+    """
+    plus, minus = cl < -h, cl > h
+    gap = np.where(plus, h - (hi - cl), np.where(minus, h - (cl - lo), 0.0))
+    t = np.maximum(np.abs(gap) - cfg.tightness_buffer_m, 0.0)
+    vis = (plus | minus).astype(np.float64)
+    return vis * (t * t / (t * t + tau2)), vis
+
+
+def _faces_to_cloud(ext: np.ndarray, cl: np.ndarray, h: np.ndarray, tau2: float, cfg: TranslateConfig) -> np.ndarray:
+    """L_tight of the faces-to-cloud reading for G centres.
+
+    ext (2, 3, 1 | G) from :func:`_cloud_extremes`; cl (3, G) centres in box coordinates; h (3,)
+    half extents. The mean over the visible faces of :func:`_face_gap_phi`; 1 when none is visible
+    (the camera inside the box).
+    """
+    f = np.zeros(cl.shape[1])
+    n = np.zeros(cl.shape[1])
+    for k in range(3):
+        fk, vk = _face_gap_phi(ext[0, k], ext[1, k], cl[k], float(h[k]), tau2, cfg)
+        f, n = f + fk, n + vk
+    return np.where(n > 0, f / np.maximum(n, 1.0), 1.0)
+
+
 def _terms_3d(
     aq: np.ndarray, pq: np.ndarray, c_loc: np.ndarray, h: np.ndarray, tau2: float, cfg: TranslateConfig
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -158,7 +204,9 @@ def _terms_3d(
         l_in = 1.0 - (tau2 / ((e * e).sum(axis=0) + tau2)).mean(axis=-1)
     else:
         l_in = np.zeros(G)
-    if pq.shape[-1]:
+    if pq.shape[-1] and cfg.tightness == "faces_to_cloud":
+        l_tight = _faces_to_cloud(_cloud_extremes(pq, cfg.tightness_quantile), cl[..., 0], h, tau2, cfg)
+    elif pq.shape[-1]:
         q = pq - cl
         o = np.maximum(np.abs(q) - hc, 0.0)
         o *= o
@@ -193,7 +241,13 @@ def _terms_3d_grid(
         l_in = 1.0 - (tau2 / (e2 + tau2)).mean(axis=-1)
     else:
         l_in = np.zeros(batch)
-    if pq.shape[-1]:
+    if pq.shape[-1] and cfg.tightness == "faces_to_cloud":
+        ext = _cloud_extremes(pq[:, None, :], cfg.tightness_quantile)  # (2, 3, 1)
+        per_axis = [_face_gap_phi(ext[0, k, 0], ext[1, k, 0], cl[k][..., 0], h[k], tau2, cfg) for k in range(3)]
+        n_vis = sum(v for _, v in per_axis)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            l_tight = np.where(n_vis > 0, sum(f for f, _ in per_axis) / np.maximum(n_vis, 1), 1.0)
+    elif pq.shape[-1]:
         over2, perp2 = [], []
         for k in range(3):
             q = pq[k] - cl[k]
