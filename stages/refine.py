@@ -24,6 +24,13 @@ register_section("translate", TranslateConfig)
 register_section("rotate", RotateConfig)
 
 
+def outline_shape(candidate: dict) -> str:
+    """"cylinder" for a candidate its generator fitted as round (diagnostic ``round`` = 1), else "cuboid"."""
+    diag = candidate.get("diagnostics") or {}
+    diag = dict(diag) if not isinstance(diag, dict) else diag
+    return "cylinder" if diag.get("round", 0.0) >= 0.5 else "cuboid"
+
+
 class _RefineStage(ShardStage):
     source_table: str = ""
 
@@ -57,7 +64,8 @@ class TranslateStage(_RefineStage):
         cfg: TranslateConfig = config["translate"]  # type: ignore[assignment]
         K = np.asarray(geo["K_px"])
         res = optimize_translation(np.asarray(c["center_cam"]), np.asarray(c["dimensions"]), np.asarray(c["R_cam"]),
-                                   anchors, points, box2d, K, (geo["working_width"], geo["working_height"]), cfg)
+                                   anchors, points, box2d, K, (geo["working_width"], geo["working_height"]), cfg,
+                                   outline_shape(c))
         if not np.all(np.isfinite(res.center)):
             raise RowError("translate_failed", f"{c['candidate_id']}: non-finite centre after optimisation")
         diag = dict(c["diagnostics"] or {})
@@ -85,7 +93,7 @@ class RotateStage(_RefineStage):
         K = np.asarray(geo["K_px"])
         res = optimize_rotation(np.asarray(c["center_cam"]), np.asarray(c["dimensions"]), np.asarray(c["R_cam"]),
                                 anchors, points, box2d, K, np.asarray(geo["gravity_cam"]), cfg, tcfg,
-                                (geo["working_width"], geo["working_height"]))
+                                (geo["working_width"], geo["working_height"]), outline_shape(c))
         diag = dict(c["diagnostics"] or {})
         diag.update({"rotate_yaw_delta_deg": float(res.yaw_delta_deg), "rotate_improved": float(res.improved),
                      "rotate_loss_before": float(res.loss_before)})

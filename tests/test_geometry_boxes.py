@@ -11,6 +11,7 @@ from datagen.geometry import (
     box_corners,
     canonicalize,
     corners_to_box,
+    cylinder_rim_points,
     from_10d,
     matrix_to_quat,
     quat_to_matrix,
@@ -152,3 +153,18 @@ def test_box3d_helpers() -> None:
     np.testing.assert_allclose(b.to_10d(), [0, 0, 5, 3, 1, 2, 1, 0, 0, 0])
     row = b.as_row()
     assert row["R_cam"] == [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
+
+
+def test_cylinder_rims_lie_on_the_inscribed_ellipses_of_the_top_and_bottom_faces() -> None:
+    center, dims, R = _random_boxes(5, seed=3)
+    rims = cylinder_rim_points(center, dims, R, n=12)
+    assert rims.shape == (5, 24, 3)
+    local = np.einsum("gij,gkj->gki", R.transpose(0, 2, 1), rims - center[:, None, :])  # box coordinates
+    L, H, W = dims[:, 2], dims[:, 1], dims[:, 0]
+    np.testing.assert_allclose(np.abs(local[..., 1]), np.broadcast_to(0.5 * H[:, None], (5, 24)), atol=1e-9)
+    ellipse = (local[..., 0] / (0.5 * L[:, None])) ** 2 + (local[..., 2] / (0.5 * W[:, None])) ** 2
+    np.testing.assert_allclose(ellipse, 1.0, atol=1e-9)
+    # Inside the box, and it touches each side face once: the same axis-aligned extent.
+    corners = box_corners(center, dims, R)
+    lc = np.einsum("gij,gkj->gki", R.transpose(0, 2, 1), corners - center[:, None, :])
+    np.testing.assert_allclose(np.abs(local).max(1), np.abs(lc).max(1), atol=1e-9)

@@ -296,3 +296,19 @@ def test_box_path_prefers_the_object_over_a_nearer_occluder_crossing_the_box() -
     old = extract_object_points(depth, K, _bbox(m_obj), None, None, no_leak, np.random.default_rng(0), gravity=g,
                                 floor=(g, 1.2))
     assert _inside(old.points, obj_lo, obj_hi, tol=0.05).mean() < 0.5  # the cue is what decides
+
+
+def test_leak_is_averaged_over_the_sides_a_region_touches() -> None:
+    """An object whose top side runs on into a box standing on it (1 of 4 sides) leaks 0.25; an
+    occluder entering from the left, touching only that side, leaks fully; pooled cell counts
+    would have called the object 0.8 leaky (its long top side dominates)."""
+    from datagen.lifting.object_points import _side_mean_leak
+
+    # rows: top, bottom, left, right; columns: region 0 (none), object, occluder
+    tot = np.array([[0, 160, 0], [0, 10, 0], [0, 8, 12], [0, 8, 0]], dtype=float)
+    hits = np.array([[0, 155, 0], [0, 0, 0], [0, 0, 12], [0, 0, 0]], dtype=float)
+    leak = _side_mean_leak(hits, tot)
+    assert leak[0] == 0.0
+    assert leak[1] == pytest.approx((155 / 160) / 4)
+    assert leak[2] == 1.0
+    assert hits[:, 1].sum() / tot[:, 1].sum() > 0.8

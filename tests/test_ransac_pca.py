@@ -367,3 +367,23 @@ def test_boxes_stay_rectangles_and_a_circle_wider_than_the_2d_box_is_refused() -
     fit = fit_ransac_pca(narrow, g, RansacPcaConfig(), np.random.default_rng(0))
     loose = fit_ransac_pca(narrow, g, RansacPcaConfig(round_max_width_ratio=10.0), np.random.default_rng(0))
     assert fit.diagnostics["round"] == 0.0 and loose.diagnostics["round"] == 1.0
+
+
+def test_boundary_compensation_gives_back_the_outline_the_points_lost() -> None:
+    """Points of a box seen as an L-shape, with its outline eroded by 4 px (2.7 cm at 4 m): the fit
+    is ~5 cm short per footprint axis without compensation and within 2.5 cm with it."""
+    rng = np.random.default_rng(12)
+    g = np.array([0.0, 1.0, 0.0])
+    dims = np.array([0.6, 0.8, 1.0])
+    center = np.array([0.3, 0.6, 4.0])
+    R = upright_rotation(g, 0.5)
+    lost = 4 * 4.0 / 600.0
+    P = _box_face_points(dims - 2 * lost, 0.5, g, center, _visible_faces(R, center), 600, 0.002, rng)
+    P = P[P[:, 1] > center[1] - 0.5 * dims[1] + lost]  # nothing within `lost` of the top
+    obj = _viewed(P, center, dims, R)
+    obj.boundary_px = 4.0
+    fits = {on: fit_ransac_pca(obj, g, RansacPcaConfig(boundary_compensation=on, frustum_growth=False),
+                               np.random.default_rng(0)) for on in (True, False)}
+    np.testing.assert_allclose(fits[True].dimensions[[0, 2]], dims[[0, 2]], atol=0.025)
+    assert np.all(fits[False].dimensions[[0, 2]] < dims[[0, 2]] - 0.04)
+    assert fits[True].diagnostics["boundary_margin_m"] == pytest.approx(lost, rel=0.1)  # at the points' depth

@@ -230,7 +230,48 @@ def test_faces_to_cloud_tightness_keeps_an_open_shelf_where_points_to_faces_pull
     pts = np.concatenate([front, back]) @ R.T + c + rng.normal(0.0, 0.003, (1000, 3))
     anchors = pts[rng.choice(len(pts), 256, replace=False)]
     box2d = project_boxes(c[None], d[None], R[None], K, IMG).clipped_xyxy[0]
-    faces = optimize_translation(c, d, R, anchors, pts, box2d, K, IMG, TranslateConfig())
-    points = optimize_translation(c, d, R, anchors, pts, box2d, K, IMG, TranslateConfig(tightness="points_to_faces"))
+    any_gain = TranslateConfig(min_improvement=0.0)  # the loss's optimum itself, not the acceptance rule
+    faces = optimize_translation(c, d, R, anchors, pts, box2d, K, IMG, any_gain)
+    points = optimize_translation(c, d, R, anchors, pts, box2d, K, IMG,
+                                  any_gain.model_copy(update={"tightness": "points_to_faces"}))
     assert np.linalg.norm(faces.center - c) < 0.01
     assert points.center[2] - c[2] > 0.02
+
+
+def test_small_gains_keep_the_input_centre() -> None:
+    """A box 3 % too small at the GT centre: the optimum slides it closer to fill the 2D box, a
+    gain below min_improvement, so the GT centre stays; with min_improvement 0 it moves."""
+    s = make_scene(2)
+    small = 0.97 * s["dims"]
+    keep = optimize_translation(s["center"], small, s["R"], s["anchors"], s["points"], s["box2d"], K, IMG,
+                                TranslateConfig())
+    move = optimize_translation(s["center"], small, s["R"], s["anchors"], s["points"], s["box2d"], K, IMG,
+                                TranslateConfig(min_improvement=0.0))
+    assert keep.method == "kept" and np.array_equal(keep.center, s["center"])
+    assert move.method == "optimised" and s["center"][2] - move.center[2] > 0.05
+    assert keep.loss_before - move.loss_after < 0.03
+
+
+def test_a_round_object_is_compared_through_its_cylinder_outline() -> None:
+    """A can's 2D box is its cylinder's silhouette, narrower than its box's projection at a 45°
+    yaw: the cylinder outline matches it at the GT (the cuboid's IoU is ~0.7), the optimum stays
+    there, and the rotation does not search a yaw that changes nothing."""
+    from datagen.geometry.boxes import cylinder_rim_points
+    from datagen.lifting.rotate import optimize_rotation
+
+    rng = np.random.default_rng(6)
+    c, d, R = np.array([0.3, 0.5, 3.0]), np.array([0.4, 0.6, 0.4]), rot_y(np.deg2rad(45.0))
+    a = np.arctan2(-c[2], -c[0]) + rng.uniform(-0.5 * np.pi, 0.5 * np.pi, 800)  # the near half
+    pts = np.column_stack([c[0] + 0.2 * np.cos(a), c[1] + rng.uniform(-0.3, 0.3, 800), c[2] + 0.2 * np.sin(a)])
+    anchors = pts[:256]
+    uv = (cylinder_rim_points(c, d, R, 64) @ K.T)
+    uv = uv[:, :2] / uv[:, 2:]
+    box2d = np.concatenate([uv.min(0), uv.max(0)])
+    any_gain = TranslateConfig(min_improvement=0.0)
+    cyl = optimize_translation(c, d, R, anchors, pts, box2d, K, IMG, any_gain, "cylinder")
+    cub = optimize_translation(c, d, R, anchors, pts, box2d, K, IMG, any_gain, "cuboid")
+    assert np.linalg.norm(cyl.center - c) < 0.01
+    assert cyl.iou2d > 0.97 and cub.iou2d < 0.75
+    rot = optimize_rotation(c, d, R @ rot_y(0.3), anchors, pts, box2d, K, np.array([0.0, 1.0, 0.0]), RotateConfig(),
+                            TranslateConfig(), IMG, "cylinder")
+    assert rot.yaw_delta_deg == 0.0 and not rot.improved

@@ -59,6 +59,23 @@ def box_corners(center: np.ndarray, dimensions: np.ndarray, R: np.ndarray) -> np
     return np.einsum("...ij,...kj->...ki", np.asarray(R, dtype=np.float64), local) + center[..., None, :]
 
 
+def cylinder_rim_points(center: np.ndarray, dimensions: np.ndarray, R: np.ndarray, n: int = 16) -> np.ndarray:
+    """Points on the top and bottom rims of the upright (elliptic) cylinder inscribed in boxes.
+
+    The cylinder's axis is the box's local y (spanning H); its rims are the ellipses with
+    semi-axes L / 2 and W / 2 in the top and bottom faces. A round object's silhouette is its
+    cylinder's, which is narrower than its box's: 2D boxes of round objects are compared with the
+    bounds of these points. center (..., 3) m, dimensions (..., 3) = (W, H, L) m, R (..., 3, 3)
+    -> (..., 2n, 3) m in the camera frame.
+    """
+    center = np.asarray(center, dtype=np.float64)
+    ext = local_extents(dimensions)  # (..., 3) = (L, H, W) along local x, y, z
+    a = np.linspace(0.0, 2.0 * np.pi, n, endpoint=False)
+    unit = np.concatenate([np.column_stack([np.cos(a), np.full(n, s), np.sin(a)]) for s in (-1.0, 1.0)])
+    local = 0.5 * unit * ext[..., None, :]  # (..., 2n, 3)
+    return np.einsum("...ij,...kj->...ki", np.asarray(R, dtype=np.float64), local) + center[..., None, :]
+
+
 def yaw_of(R: np.ndarray) -> np.ndarray:
     """Yaw as WildDet3D's evaluator measures it: atan2(-R[2,0], R[0,0]). (..., 3, 3) -> (...,)."""
     R = np.asarray(R, dtype=np.float64)

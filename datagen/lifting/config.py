@@ -153,6 +153,11 @@ class RansacPcaConfig(BaseModel):
     floor_snap_m: float = Field(
         0.08, ge=0.0, description="bottom within this distance (m) of the floor plane: the box extends to the floor"
     )
+    boundary_compensation: bool = Field(
+        True,
+        description="(ours) widen the footprint and raise the top by the outline the points lost (mask erosion, "
+        "the box path's dropped edge cells), converted to metres at the object's depth",
+    )
     round_fit: bool = Field(
         True, description="(ours) also fit a circle to the footprint; a round object gets the circle's square"
     )

@@ -29,7 +29,10 @@ goes on smoothly across a side of the box (same depth just outside) is backgroun
 or an occluder entering the box ("leak"); (b) the object's pixels touch all four sides, so the
 chosen set of regions should span the box. Each big region seeds a candidate set (itself plus
 the non-leaking big regions at a similar depth), scored by size x centrality x nearness x
-(1 - leak)^leak_power x span^span_power.
+(1 - leak)^leak_power x span^span_power. A region's leak is the mean over the box sides it
+touches of its share of cells there that run on outside: an object may run on across one side
+into something it touches without a depth step (a box standing on a table crosses the table's
+top side), background and occluders run on across every side they touch.
 
 Both are then cleaned the same way: statistical outlier removal (mean kNN distance), HDBSCAN on a
 random subsample with the labels carried to every point by its nearest clustered neighbour,
@@ -86,7 +89,9 @@ class ObjectPoints:
     before subsampling (estimated as valid region pixels x the share of the working sample that
     survived cleaning); occlusion_ratio in [0, 1]; source "mask" | "box". The 2D view the points
     came from, for fitters that use the box as a constraint (None when unknown): box_xyxy (4,) px,
-    K (3, 3) and image_size (w, h) px, all at the depth map's resolution.
+    K (3, 3) and image_size (w, h) px, all at the depth map's resolution. boundary_px: how far
+    (px) inside the object's outline its outermost points lie by construction: the mask path's
+    erosion radius, the box path's grid stride (the cells on a depth step are dropped).
     """
 
     points: np.ndarray
@@ -97,6 +102,7 @@ class ObjectPoints:
     box_xyxy: np.ndarray | None = None
     K: np.ndarray | None = None
     image_size: tuple[int, int] | None = None
+    boundary_px: float = 0.0
 
 
 # ----------------------------------------------------------------------------- mask erosion
@@ -446,12 +452,12 @@ def _box_foreground(
     # half of the box.
     central = (np.abs(gi - 0.5 * (gh - 1)) <= 0.25 * gh) & (np.abs(gj - 0.5 * (gw - 1)) <= 0.25 * gw)
     c_share = np.bincount(lab_pt, weights=central.astype(np.float64), minlength=n_lab) / np.maximum(cnt, 1)
-    hits, tot = _region_leak(depth, bounds, s, z, lab, n_lab, cfg, plane, K_crop)
+    hits, tot = _region_leak(depth, bounds, s, z, lab, n_lab, cfg, plane, K_crop)  # (4, n_lab) each
     # Each big region seeds a candidate set: it and the big regions at a similar depth that do
     # not leak. A set is scored by its size, centrality and nearness as before, times
     # (1 - leak)^leak_power and span^span_power: the object's visible pixels touch all four sides
     # of its tight box, so the set's bounding box should fill the box.
-    leak_r = np.where(tot > 0, hits / np.maximum(tot, 1), 0.0)
+    leak_r = _side_mean_leak(hits, tot)
     r_lo = np.full(n_lab, gh, dtype=np.int64)
     r_hi = np.full(n_lab, -1, dtype=np.int64)
     c_lo = np.full(n_lab, gw, dtype=np.int64)
@@ -465,8 +471,7 @@ def _box_foreground(
         members = big & (np.abs(zmean - zmean[seed]) <= cfg.keep_depth_m) & (leak_r <= cfg.leak_max)
         members[seed] = True
         n_set = cnt[members].sum()
-        t_set = tot[members].sum()
-        leak = hits[members].sum() / t_set if t_set > 0 else 0.0
+        leak = float(_side_mean_leak(hits[:, members].sum(1, keepdims=True), tot[:, members].sum(1, keepdims=True))[0])
         span_w = (c_hi[members].max() - c_lo[members].min() + 1) / gw
         span = span_w * (r_hi[members].max() - r_lo[members].min() + 1) / gh
         sc = (
@@ -493,6 +498,19 @@ def _box_foreground(
     return pts[fg], s, n_occ / (n_occ + float(fg.sum()))
 
 
+def _side_mean_leak(hits: np.ndarray, tot: np.ndarray) -> np.ndarray:
+    """Leak share per region: the mean over the box sides it touches of the share of its cells
+    there whose surface goes on outside. (4, R) counts -> (R,), 0 for a region touching no side.
+
+    Per side, not pooled: an object's region may run on across one side into a neighbour it
+    touches without a depth step (the box standing on a table crosses the table's top side), while
+    background and occluders run on across every side they touch.
+    """
+    share = np.where(tot > 0, hits / np.maximum(tot, 1), 0.0)
+    n_sides = (tot > 0).sum(0)
+    return np.where(n_sides > 0, share.sum(0) / np.maximum(n_sides, 1), 0.0)
+
+
 def _region_leak(
     depth: np.ndarray,
     bounds: tuple[int, int, int, int],
@@ -504,22 +522,34 @@ def _region_leak(
     plane: tuple[np.ndarray, float] | None,
     K_crop: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Per region (n_lab,): its cells next to the box's sides whose surface goes on outside, and
-    all its cells next to the sides (the leak share is their ratio).
+    """Per side (top, bottom, left, right) and region, (4, n_lab): its cells next to that side whose
+    surface goes on outside, and all its cells next to that side.
 
     The 2D box is the tight box of the object's visible pixels, so nothing of the object lies
     outside it: a region whose depth continues smoothly across a side (same surface just outside)
     is background, a neighbour or an occluder entering the box. Cells within ``leak_band_cells``
     of a side are compared with the depth just outside it (``_outside_depths``), the step
     threshold growing with the distance; sides on the image border give no evidence, and outside
-    depths on the support plane (the table under a cup) do not count as continuation.
+    depths on the support plane (the table under a cup, the floor beside a table's legs) do not
+    count as continuation.
     """
     gh, gw = lab.shape
     outs = _outside_depths(depth, bounds, s, gh, gw, cfg.leak_gap_px)
     x0, y0, _, _ = bounds
-    hits = np.zeros(n_lab)
-    tot = np.zeros(n_lab)
+    hits = np.zeros((4, n_lab))
+    tot = np.zeros((4, n_lab))
     nb = max(1, cfg.leak_band_cells)
+    Kf = K_crop.copy()
+    Kf[0, 2] += x0
+    Kf[1, 2] += y0
+    # Pixel (col, row) of each side's outside samples, as _outside_depths reads them.
+    x1, y1 = bounds[2], bounds[3]
+    cols, rows = np.arange(gw) * s + x0, np.arange(gh) * s + y0
+    gap = cfg.leak_gap_px
+    sample_px = [
+        (cols, np.full(gw, y0 - gap - 1)), (cols, np.full(gw, y1 - 1 + gap + 1)),
+        (np.full(gh, x0 - gap - 1), rows), (np.full(gh, x1 - 1 + gap + 1), rows),
+    ]
     for side, zo in enumerate(outs):
         if zo is None:
             continue
@@ -538,18 +568,15 @@ def _region_leak(
             dist = (k * s + cfg.leak_gap_px + 2) / max(s, 1)
             thr = np.maximum(cfg.edge_abs_m, cfg.edge_rel * z_k) * np.sqrt(s * max(1.0, dist))
             cont = np.isfinite(zo) & (np.abs(zo - z_k) <= thr)
-            if plane is not None and side == 1 and np.any(cont):
+            if plane is not None and np.any(cont):
                 # The outside sample's 3D point: on the support plane is no continuation.
-                ii = np.arange(gw) * s + x0
-                jj = np.full(gw, bounds[3] - 1 + cfg.leak_gap_px + 1, dtype=np.float64)
-                Kf = K_crop.copy()
-                Kf[0, 2] += x0
-                Kf[1, 2] += y0
+                ii, jj = (np.asarray(a, dtype=np.float64) for a in sample_px[side])
                 X = np.stack([(ii - Kf[0, 2]) / Kf[0, 0] * zo, (jj - Kf[1, 2]) / Kf[1, 1] * zo, zo], 1)
-                on_plane = np.abs(X @ plane[0] - plane[1]) < 2 * cfg.support_band_m
+                with np.errstate(invalid="ignore"):
+                    on_plane = np.abs(X @ plane[0] - plane[1]) < 2 * cfg.support_band_m
                 cont &= ~on_plane
-            hits += np.bincount(lab_k[m], weights=cont[m].astype(np.float64), minlength=n_lab)
-            tot += np.bincount(lab_k[m], minlength=n_lab)
+            hits[side] += np.bincount(lab_k[m], weights=cont[m].astype(np.float64), minlength=n_lab)
+            tot[side] += np.bincount(lab_k[m], minlength=n_lab)
     return hits, tot
 
 
@@ -616,7 +643,7 @@ def extract_object_points(
     if m_full is not None:
         source = "mask"
         mc = m_full[y0:y1, x0:x1]
-        er, _ = erode_mask_adaptive(mc, cfg)
+        er, boundary_px = erode_mask_adaptive(mc, cfg)
         region = er & np.isfinite(D) & (D > 0)
         n_region = int(region.sum())
         if n_region > cfg.max_points:
@@ -637,6 +664,7 @@ def extract_object_points(
     else:
         source = "box"
         pts, stride, occ_ratio = _box_foreground(depth, (x0, y0, x1, y1), Kc, cfg, rng, gravity, floor, others)
+        boundary_px = stride
         n_grid = pts.shape[0]
         if n_grid > cfg.max_points:
             pts = pts[np.sort(rng.choice(n_grid, cfg.max_points, replace=False))]
@@ -658,6 +686,7 @@ def extract_object_points(
         box_xyxy=np.asarray(box_xyxy, dtype=np.float64).reshape(4).copy(),
         K=K.copy(),
         image_size=(W, H),
+        boundary_px=float(boundary_px),
     )
 
 

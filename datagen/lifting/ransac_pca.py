@@ -19,6 +19,10 @@ in (x, z) times a vertical interval in y.
    inliers cover ``round_min_span_deg`` of arc, its centre lies beyond the arc from the camera and
    the cylinder would not look wider than the 2D box, the footprint is the circle's 2r x 2r square:
    a can or a lamp shade shows only its near half, which no rectangle edge completes.
+2c. Boundary compensation (ours): the outermost points lie ``obj.boundary_px`` inside the object's
+   outline (the mask's erosion radius, the box path's dropped edge cells); the footprint grows by
+   that many pixels' worth of metres at the points' median depth on every side, the top rises by
+   as much.
 3. Height: the vertical extent; when the floor plane is given and the bottom is within
    ``floor_snap_m`` of it, the box reaches down to the floor (the bottom rows of an object are
    often cut by erosion, occlusion or the floor's own points being removed).
@@ -150,10 +154,10 @@ def _circle_fits_2d_box(
 ) -> bool:
     """Whether a vertical cylinder of that radius would look no wider than the object's 2D box.
 
-    Background points on an arc-like spread (box-only masks) can fit a large circle; its silhouette
-    (the circle at height y, gravity-aligned frame, projected and clipped to the image) must not be
-    wider than ``round_max_width_ratio`` times the 2D box plus ``frustum_tol_px``. True when the
-    view (box, K, image size) is unknown.
+    Background points on an arc-like spread (box-only clouds) can fit a large circle; its
+    silhouette (the circle at height y, gravity-aligned frame, projected and clipped to the image)
+    must not be wider than ``round_max_width_ratio`` times the 2D box plus ``frustum_tol_px``.
+    True when the view (box, K, image size) is unknown.
     """
     if obj.box_xyxy is None or obj.K is None or obj.image_size is None:
         return True
@@ -302,7 +306,8 @@ def fit_ransac_pca(
     floor), grown_thin_side (1 when the hidden depth was set by min_aspect), yaw_minus_pca_deg,
     n_fit_points, frustum_gain (edge loss removed by step 4), frustum_grown_m (largest footprint
     growth of step 4), frustum_bottom_m (how far step 4 moved the bottom down), round (1 when the
-    circle's square was taken, step 2b), circle_vs_rectangle (their score ratio).
+    circle's square was taken, step 2b), circle_vs_rectangle (their score ratio),
+    boundary_margin_m (step 2c's growth per side).
     """
     g = np.asarray(gravity, dtype=np.float64)
     g = g / np.linalg.norm(g)
@@ -371,6 +376,14 @@ def fit_ransac_pca(
                 lo, hi = np.array([cu - rad, cv - rad]), np.array([cu + rad, cv + rad])
                 is_round = 1.0
 
+    # The outermost points lie boundary_px inside the object's outline (erosion, dropped edge
+    # cells): the extents they span are short by that much on every silhouette side.
+    margin = 0.0
+    if cfg.boundary_compensation and obj.boundary_px > 0 and obj.K is not None:
+        z_med = float(np.median(P[:, 2]))
+        margin = float(obj.boundary_px) * z_med / float(obj.K[0, 0])
+        lo, hi = lo - margin, hi + margin
+        y_top -= float(obj.boundary_px) * z_med / float(obj.K[1, 1])
     contact = 0.0
     y_floor = None
     if floor is not None:
@@ -433,6 +446,7 @@ def fit_ransac_pca(
         "frustum_grown_m": grown_fp,
         "frustum_bottom_m": grown_bottom,
         "round": is_round,
+        "boundary_margin_m": margin,
         "circle_vs_rectangle": float(circle_ratio),
     }
     return FitResult(center=center, dimensions=dims, R=R, diagnostics=diag)

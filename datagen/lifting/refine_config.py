@@ -67,6 +67,12 @@ class TranslateConfig(BaseModel):
         1e-3, gt=0.0, description="(ours) central-difference step of the gradient, as a share of each half-extent"
     )
 
+    min_improvement: float = Field(
+        0.03, ge=0.0,
+        description="(ours) keep the input centre unless the optimum lowers the loss by at least this; small gains "
+        "are the loss's bias (measured: accepting all cost 0.04-0.07 median 3D IoU on synth)",
+    )
+
     # --- adaptive switch to height-based scaling
     adaptive_switch: bool = Field(True, description="fall back to height scaling when the optimised box fits badly")
     switch_iou: float = Field(

@@ -8,13 +8,15 @@ H, z spans W); gravity is a unit down vector in the camera frame; an upright box
    set exactly to g; the other two axes keep their extents and the heading that best preserves
    both of their horizontal directions; the result is canonical (W <= L, yaw in [0, pi)).
 2. :func:`optimize_rotation`: yaw offsets about gravity through the box centre are scored with
-   the translation loss (``box_fit_loss``: anchors inside, points on the visible faces, 1 - GIoU
+   the translation loss (``box_fit_loss``: anchors inside, visible faces close to the cloud, 1 - GIoU
    of the projection), all offsets in one vectorised call: a coarse grid of +-yaw_range_deg in
    yaw_step_deg steps, then a finer grid of +-one coarse step around the best. The best offset
    is kept only when it lowers the loss by at least ``min_improvement`` at the *same* centre, so
    the change is the yaw's doing; the centre is then re-optimised by L-BFGS-B at the new yaw
    (kept if it lowers the loss further), since the centre was fitted for the old yaw, and the
-   fine yaw grid is evaluated once more at that centre.
+   fine yaw grid is evaluated once more at that centre. Round objects (``shape="cylinder"``,
+   ransac_pca's circle fits) are compared through their cylinder's outline and get no yaw
+   search: turning a cylinder changes neither its silhouette nor its fit to the points.
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ import numpy as np
 from datagen.geometry.boxes import canonicalize, local_extents, rot_y
 from datagen.geometry.gravity import gravity_aligned_frame, upright_rotation
 from datagen.lifting.refine_config import RotateConfig, TranslateConfig
-from datagen.lifting.translate import ImageSize, _loss_terms, _prepare, refine_center
+from datagen.lifting.translate import ImageSize, Shape, _loss_terms, _prepare, refine_center
 
 __all__ = ["RotationResult", "align_to_gravity", "optimize_rotation"]
 
@@ -98,13 +100,16 @@ def optimize_rotation(
     cfg: RotateConfig,
     translate_cfg: TranslateConfig,
     image_size: ImageSize = None,
+    shape: Shape = "cuboid",
 ) -> RotationResult:
     """Gravity-align a box, then refine its yaw about gravity (module docstring).
 
     center (3,) m, dims (3,) = (W, H, L) m, R (3, 3): the box, camera frame (typically the output
     of the translation step); anchors (A, 3) m, points (P, 3) m: the object's points;
     box2d_xyxy (4,) px; K (3, 3); gravity (3,) down, camera frame; translate_cfg: the loss and
-    the L-BFGS-B settings; image_size (w, h) px or None (then the projection is not clipped).
+    the L-BFGS-B settings; image_size (w, h) px or None (then the projection is not clipped);
+    shape: "cylinder" for round objects, whose 2D term uses the inscribed cylinder and whose yaw
+    is not searched (it changes neither their silhouette nor their points' fit).
     """
     c = np.asarray(center, dtype=np.float64).reshape(3)
     args = _prepare(dims, R, anchors, points, box2d_xyxy, K, translate_cfg)
@@ -115,7 +120,7 @@ def optimize_rotation(
         """Losses of rotations Rs (3, 3) or (Y, 3, 3) with dims d at the centre ``at``: (1,) or (Y,)."""
         G = Rs.shape[0] if Rs.ndim == 3 else 1
         c_g = np.broadcast_to(at, (G, 3))
-        return _loss_terms(c_g, d, Rs, *args[2:], tc, image_size, with_iou=False)["loss"]
+        return _loss_terms(c_g, d, Rs, *args[2:], tc, image_size, with_iou=False, shape=shape)["loss"]
 
     if cfg.gravity_align:
         d_a, R_a = align_to_gravity(args[0], args[1], gravity)
@@ -123,7 +128,7 @@ def optimize_rotation(
         d_a, R_a = canonicalize(args[0], args[1])
     # R_a @ rot_y(delta) turns the box about its own y axis, which is gravity after alignment.
     # The coarse offsets include 0, so the aligned box's own loss comes with them.
-    coarse = _yaw_offsets(cfg.yaw_range_deg if cfg.yaw_refine else 0.0, cfg.yaw_step_deg)
+    coarse = _yaw_offsets(cfg.yaw_range_deg if cfg.yaw_refine and shape == "cuboid" else 0.0, cfg.yaw_step_deg)
     l_coarse = losses(R_a @ rot_y(np.deg2rad(coarse)), d_a)
     loss0 = float(l_coarse[coarse.size // 2])
 
@@ -150,7 +155,8 @@ def optimize_rotation(
     c_new, loss_new = c.copy(), loss_yaw
     if cfg.retranslate == "lbfgs" and cfg.retranslate_max_iter > 0:
         c_new, loss_new = refine_center(
-            c, d_a, R_new, *args[2:], image_size, tc, max_iter=cfg.retranslate_max_iter, loss_at_start=loss_yaw
+            c, d_a, R_new, *args[2:], image_size, tc, max_iter=cfg.retranslate_max_iter, loss_at_start=loss_yaw,
+            shape=shape,
         )
         if cfg.yaw_fine_steps > 0:
             # The yaw was chosen at the old centre; the fine grid again, at the new one.

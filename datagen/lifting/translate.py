@@ -47,6 +47,13 @@ ever triggering, so it also stops after two iterations that each move the centre
 ``xtol_rel`` half-extents (ours). The loss sees evenly strided subsets of at most 256 anchors
 and 256 points, which keeps one evaluation of the 7 stencil centres at ~0.2 ms.
 
+Acceptance (ours): the optimised centre replaces the input only when it lowers the loss by at
+least ``min_improvement`` (0.03, as for the rotation's yaw); else the input is kept (method
+"kept"). A candidate fitted to the same points and 2D box sits near the loss's floor already, and
+there the remaining gain is the loss's bias (a box 5 % too small slides 5 % closer to fill the 2D
+box, which at 3 m is 15 cm): on the synthetic eval sets accepting every gain lowered the median
+3D IoU of refined ransac_pca boxes by 0.04-0.07. Model candidates at a wrong depth gain far more.
+
 Adaptive switch (our reading of the paper, which does not say which IoU is compared): when the
 optimised box's projected 2D IoU with the annotation is below ``switch_iou`` (0.4), the points
 are not trusted and the height-scaled start is used instead (see :func:`height_scaled_center`).
@@ -60,11 +67,12 @@ box's surface depths along the same pixel rays disagree by more than ``depth_rat
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 from scipy.optimize import minimize
 
-from datagen.geometry.boxes import box_corners, local_extents
+from datagen.geometry.boxes import box_corners, cylinder_rim_points, local_extents
 from datagen.geometry.camera import clip_boxes_xyxy, project_boxes, project_points
 from datagen.geometry.iou import giou_2d, iou_2d
 from datagen.lifting.refine_config import TranslateConfig
@@ -80,6 +88,9 @@ __all__ = [
 ]
 
 ImageSize = tuple[float, float] | np.ndarray | None
+# The outline whose projection is compared with the 2D box: a box's, or (round objects) the
+# inscribed upright cylinder's.
+Shape = Literal["cuboid", "cylinder"]
 
 
 @dataclass
@@ -87,8 +98,9 @@ class TranslationResult:
     """Outcome of :func:`optimize_translation`.
 
     center (3,) m, camera frame. method: "optimised" (grid + L-BFGS-B), "percentile_scaled" (the
-    start was first moved by percentile depth scaling, then optimised) or "height_scaled" (the
-    adaptive switch rejected the optimised box). loss_before / loss_after: the loss of the input
+    start was first moved by percentile depth scaling, then optimised), "kept" (the optimum
+    lowered the loss by less than ``min_improvement``: the input centre stays) or "height_scaled"
+    (the adaptive switch rejected the box). loss_before / loss_after: the loss of the input
     centre and of the returned one. iou2d: projected-box IoU with the 2D box after.
     diagnostics: per-step figures (grid and L-BFGS-B losses, iterations, both IoUs, scale factors).
     """
@@ -124,17 +136,21 @@ def _local(x: np.ndarray, R: np.ndarray) -> np.ndarray:
 
 
 def _projected_xyxy(
-    centers: np.ndarray, dims: np.ndarray, R: np.ndarray, K: np.ndarray, image_size: ImageSize, near: float
+    centers: np.ndarray, dims: np.ndarray, R: np.ndarray, K: np.ndarray, image_size: ImageSize, near: float,
+    shape: Shape = "cuboid",
 ) -> np.ndarray:
     """2D boxes (G, 4) px of G cuboids, clipped to the image when image_size is given, NaN if empty.
 
     When every corner lies beyond the near plane, project_boxes reduces to the bounds of the
     projected corners; that case (nearly all calls of the optimiser) skips its edge clipping.
+    shape "cylinder": the bounds of the inscribed upright cylinder's rims instead (a round
+    object's silhouette), falling back to the cuboid's when a rim point is nearer than ``near``.
     """
-    if R.ndim == 2:  # one rotation: the corners are the centres plus 8 fixed offsets
-        corners = centers[:, None, :] + box_corners(np.zeros(3), dims, R)
+    outline = box_corners if shape == "cuboid" else cylinder_rim_points
+    if R.ndim == 2:  # one rotation: the outline is the centres plus fixed offsets
+        corners = centers[:, None, :] + outline(np.zeros(3), dims, R)
     else:
-        corners = box_corners(centers, dims, R)  # (G, 8, 3)
+        corners = outline(centers, dims, R)  # (G, 8 | 2n, 3)
     if corners[..., 2].min() >= near:
         uv = project_points(corners, K)
         xyxy = np.concatenate([uv.min(axis=1), uv.max(axis=1)], axis=-1)
@@ -282,9 +298,10 @@ def _finish(
     cfg: TranslateConfig,
     image_size: ImageSize,
     with_iou: bool,
+    shape: Shape = "cuboid",
 ) -> dict[str, np.ndarray]:
     """Add the 2D term for centres (G, 3) to the 3D terms (G,) and assemble the loss."""
-    b = _projected_xyxy(centers, dims, R, K, image_size if cfg.clip_to_image else None, cfg.near_m)
+    b = _projected_xyxy(centers, dims, R, K, image_size if cfg.clip_to_image else None, cfg.near_m, shape)
     ok = np.all(np.isfinite(b), axis=-1)
     b = np.where(ok[:, None], b, 0.0)
     l3d = cfg.w_in * l_in + cfg.w_tight * l_tight
@@ -307,6 +324,7 @@ def _loss_terms(
     image_size: ImageSize,
     local: tuple[np.ndarray, np.ndarray] | None = None,
     with_iou: bool = True,
+    shape: Shape = "cuboid",
 ) -> dict[str, np.ndarray]:
     """The loss terms of G boxes sharing dims; anchors and points already subsampled.
 
@@ -318,7 +336,7 @@ def _loss_terms(
     c_loc = centers @ R if R.ndim == 2 else np.einsum("gk,gkj->gj", centers, R)  # (G, 3)
     aq, pq = local if local is not None else (_local(anchors, R), _local(points, R))
     l_in, l_tight = _terms_3d(aq, pq, c_loc, 0.5 * local_extents(dims), _tau2(dims, cfg), cfg)
-    return _finish(l_in, l_tight, centers, dims, R, box2d_xyxy, K, cfg, image_size, with_iou)
+    return _finish(l_in, l_tight, centers, dims, R, box2d_xyxy, K, cfg, image_size, with_iou, shape)
 
 
 def _grid_terms(
@@ -328,6 +346,7 @@ def _grid_terms(
     local: tuple[np.ndarray, np.ndarray],
     cfg: TranslateConfig,
     image_size: ImageSize,
+    shape: Shape = "cuboid",
 ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     """Loss terms on the separable grid c = c0 + R (u * h), u in ticks^3, in one evaluation.
 
@@ -345,7 +364,8 @@ def _grid_terms(
     l_in, l_tight = _terms_3d_grid(aq, pq, cl, h, _tau2(dims, cfg), cfg)
     grid_u = np.stack(np.meshgrid(ticks, ticks, ticks, indexing="ij"), -1).reshape(-1, 3)
     centers = c0 + (grid_u * h) @ R.T
-    terms = _finish(l_in.reshape(-1), l_tight.reshape(-1), centers, dims, R, args[4], args[5], cfg, image_size, False)
+    terms = _finish(l_in.reshape(-1), l_tight.reshape(-1), centers, dims, R, args[4], args[5], cfg, image_size, False,
+                    shape)
     return grid_u, terms
 
 
@@ -376,6 +396,7 @@ def box_fit_loss_terms(
     K: np.ndarray,
     cfg: TranslateConfig,
     image_size: ImageSize = None,
+    shape: Shape = "cuboid",
 ) -> dict[str, np.ndarray]:
     """All terms of the translation loss (module docstring) for G candidate centres.
 
@@ -386,7 +407,7 @@ def box_fit_loss_terms(
     Returns (G,) arrays: "l_in", "l_tight", "l3d", "l2d", "loss" (unitless) and "iou2d".
     """
     c = np.asarray(centers, dtype=np.float64).reshape(-1, 3)
-    return _loss_terms(c, *_prepare(dims, R, anchors, points, box2d_xyxy, K, cfg), cfg, image_size)
+    return _loss_terms(c, *_prepare(dims, R, anchors, points, box2d_xyxy, K, cfg), cfg, image_size, shape=shape)
 
 
 def box_fit_loss(
@@ -399,12 +420,13 @@ def box_fit_loss(
     K: np.ndarray,
     cfg: TranslateConfig,
     image_size: ImageSize = None,
+    shape: Shape = "cuboid",
 ) -> np.ndarray:
     """L = w_in L_in + w_tight L_tight + w_2d L2D for G centres in one vectorised evaluation.
 
     Shapes as in :func:`box_fit_loss_terms`; returns (G,) unitless losses.
     """
-    return box_fit_loss_terms(centers, dims, R, anchors, points, box2d_xyxy, K, cfg, image_size)["loss"]
+    return box_fit_loss_terms(centers, dims, R, anchors, points, box2d_xyxy, K, cfg, image_size, shape)["loss"]
 
 
 # ------------------------------------------------------------------------------------ scaling
@@ -418,6 +440,7 @@ def height_scaled_center(
     K: np.ndarray,
     cfg: TranslateConfig,
     image_size: ImageSize = None,
+    shape: Shape = "cuboid",
 ) -> tuple[np.ndarray, float]:
     """The height-based scaling method: move the centre along its camera ray to fit the 2D size.
 
@@ -436,10 +459,8 @@ def height_scaled_center(
     b2 = np.asarray(box2d_xyxy, dtype=np.float64).reshape(4)
     w2, h2 = b2[2] - b2[0], b2[3] - b2[1]
     for _ in range(cfg.height_scale_iters):
-        pb = project_boxes(
-            c[None], np.asarray(dims, np.float64)[None], np.asarray(R, np.float64)[None], K,
-            image_size if cfg.clip_to_image else None, cfg.near_m,
-        ).clipped_xyxy[0]
+        pb = _projected_xyxy(c[None], np.asarray(dims, np.float64), np.asarray(R, np.float64), K,
+                             image_size if cfg.clip_to_image else None, cfg.near_m, shape)[0]
         wp, hp = pb[2] - pb[0], pb[3] - pb[1]
         if not (np.isfinite(pb).all() and wp > 0 and hp > 0 and w2 > 0 and h2 > 0):
             break
@@ -519,6 +540,7 @@ def _lbfgs(
     local: tuple[np.ndarray, np.ndarray],
     cfg: TranslateConfig,
     image_size: ImageSize,
+    shape: Shape = "cuboid",
 ) -> tuple[np.ndarray, float, int, int]:
     """L-BFGS-B over the centre offset u (3,) in half-extent units along the box axes.
 
@@ -532,7 +554,7 @@ def _lbfgs(
 
     def fun(u: np.ndarray) -> tuple[float, np.ndarray]:
         c = c0 + ((u + stencil) * h) @ R.T
-        f = _loss_terms(c, *args, cfg, image_size, local=local, with_iou=False)["loss"]
+        f = _loss_terms(c, *args, cfg, image_size, local=local, with_iou=False, shape=shape)["loss"]
         return float(f[0]), (f[1::2] - f[2::2]) / (2.0 * step)
 
     if max_iter <= 0:
@@ -569,6 +591,7 @@ def refine_center(
     cfg: TranslateConfig,
     max_iter: int | None = None,
     loss_at_start: float | None = None,
+    shape: Shape = "cuboid",
 ) -> tuple[np.ndarray, float]:
     """L-BFGS-B alone (no grid, no switch) from ``center``: the local step of the translation.
 
@@ -581,8 +604,9 @@ def refine_center(
     c0 = np.asarray(center, dtype=np.float64).reshape(3)
     f0 = loss_at_start
     if f0 is None:
-        f0 = float(_loss_terms(c0[None], *args, cfg, image_size, local=local, with_iou=False)["loss"][0])
-    c, f, _, _ = _lbfgs(c0, np.zeros(3), cfg.max_iter if max_iter is None else max_iter, args, local, cfg, image_size)
+        f0 = float(_loss_terms(c0[None], *args, cfg, image_size, local=local, with_iou=False, shape=shape)["loss"][0])
+    c, f, _, _ = _lbfgs(c0, np.zeros(3), cfg.max_iter if max_iter is None else max_iter, args, local, cfg, image_size,
+                        shape)
     return (c, f) if f < f0 else (c0, f0)
 
 
@@ -596,6 +620,7 @@ def optimize_translation(
     K: np.ndarray,
     image_size: ImageSize,
     cfg: TranslateConfig,
+    shape: Shape = "cuboid",
 ) -> TranslationResult:
     """Refine a box's centre against its object points and its 2D box (module docstring).
 
@@ -614,7 +639,7 @@ def optimize_translation(
     local = (_local(args[2], R_), _local(args[3], R_))
 
     def terms(c: np.ndarray) -> dict[str, np.ndarray]:
-        return _loss_terms(np.atleast_2d(c), *args, cfg, image_size, local=local)
+        return _loss_terms(np.atleast_2d(c), *args, cfg, image_size, local=local, shape=shape)
 
     c0, pct = c_in, False
     if cfg.percentile_scaling:
@@ -625,7 +650,7 @@ def optimize_translation(
 
     n = cfg.grid_steps
     ticks = np.linspace(-cfg.grid_scale, cfg.grid_scale, n) if n > 1 else np.zeros(1)
-    grid_u, grid = _grid_terms(c0, ticks, args, local, cfg, image_size)
+    grid_u, grid = _grid_terms(c0, ticks, args, local, cfg, image_size, shape)
     grid_loss = grid["loss"]
     best = int(np.argmin(grid_loss))
     diag.update(grid_best_loss=float(grid_loss[best]), grid_start_loss=float(grid_loss[len(grid_u) // 2]))
@@ -633,18 +658,25 @@ def optimize_translation(
     same = not pct and n % 2 == 1
     loss_before = float(grid_loss[len(grid_u) // 2]) if same else float(terms(c_in)["loss"][0])
 
-    c_opt, _, nit, nfev = _lbfgs(c0, grid_u[best], cfg.max_iter, args, local, cfg, image_size)
+    c_opt, _, nit, nfev = _lbfgs(c0, grid_u[best], cfg.max_iter, args, local, cfg, image_size, shape)
     t_opt = terms(c_opt)
     if t_opt["loss"][0] > grid_loss[best]:  # a failed line search must not lose the grid's answer
         c_opt = c0 + (grid_u[best] * h) @ R_.T
         t_opt = terms(c_opt)
     diag.update(lbfgs_iters=float(nit), lbfgs_calls=float(nfev), loss_optimised=float(t_opt["loss"][0]))
+    kept = loss_before - float(t_opt["loss"][0]) < cfg.min_improvement
+    if kept:
+        # A gain this small is within the loss's own bias (a box a few per cent too small moves
+        # closer to fill the 2D box; a non-cuboid projects wider than its outline), so it is no
+        # evidence of a better centre; a percentile move that does not pay is not kept either.
+        c_opt, t_opt, pct = c_in, terms(c_in), False
     iou_opt = float(t_opt["iou2d"][0])
     diag["iou2d_optimised"] = iou_opt
 
-    c_out, t_out, method = c_opt, t_opt, ("percentile_scaled" if pct else "optimised")
+    c_out, t_out = c_opt, t_opt
+    method = "kept" if kept else ("percentile_scaled" if pct else "optimised")
     if cfg.adaptive_switch and iou_opt < cfg.switch_iou:
-        c_h, factor = height_scaled_center(c_in, dims_, R_, args[4], args[5], cfg, image_size)
+        c_h, factor = height_scaled_center(c_in, dims_, R_, args[4], args[5], cfg, image_size, shape)
         c_out, t_out, method = c_h, terms(c_h), "height_scaled"
         diag.update(height_factor=factor, iou2d_height_scaled=float(t_out["iou2d"][0]))
 
