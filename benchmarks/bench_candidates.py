@@ -33,6 +33,7 @@ from datagen.lifting.translate import optimize_translation  # noqa: E402
 from datagen.store import Workspace  # noqa: E402
 from datagen.synth import generate_scenes  # noqa: E402
 from stages.candidates import load_image_context  # noqa: E402
+from stages.refine import outline_shape  # noqa: E402
 from stages.rules import evaluate_rules  # noqa: E402
 
 
@@ -78,11 +79,12 @@ def main() -> None:
                 t1 = time.perf_counter()
                 fit = fit_ransac_pca(pts, ctx.gravity, c_cfg.ransac_pca, rng_for(0, aid + "|r"), floor=ctx.floor)
                 t2 = time.perf_counter()
+                shape = outline_shape({"diagnostics": fit.diagnostics})  # as stages.refine does
                 tr = optimize_translation(fit.center, fit.dimensions, fit.R, pts.anchors, pts.points, ctx.boxes[aid],
-                                          ctx.K, size, t_cfg)
+                                          ctx.K, size, t_cfg, shape)
                 t3 = time.perf_counter()
                 ro = optimize_rotation(tr.center, fit.dimensions, fit.R, pts.anchors, pts.points, ctx.boxes[aid],
-                                       ctx.K, ctx.gravity, r_cfg, t_cfg, size)
+                                       ctx.K, ctx.gravity, r_cfg, t_cfg, size, shape)
                 t4 = time.perf_counter()
                 fit_tight_pca_baseline(ctx.depth_m, ctx.K, ctx.boxes[aid], c_cfg.tight_pca_baseline, ctx.gravity)
                 t5 = time.perf_counter()

@@ -52,7 +52,7 @@ class _RefineStage(ShardStage):
 @register_stage
 class TranslateStage(_RefineStage):
     name = "translate"
-    version = 1
+    version = 2  # 2: faces-to-cloud tightness, min_improvement, cylinder outlines
     after = ("candidates",)
     inputs = ("images", "geometry", "objects", "object_points", "candidates_raw")
     outputs = (TranslatedCandidateRow,)
@@ -79,7 +79,7 @@ class TranslateStage(_RefineStage):
 @register_stage
 class RotateStage(_RefineStage):
     name = "rotate"
-    version = 1
+    version = 2  # 2: cylinder outlines, no yaw search for round objects
     after = ("translate",)
     inputs = ("images", "geometry", "objects", "object_points", "candidates_translated")
     outputs = (RotatedCandidateRow,)

@@ -2,10 +2,10 @@
 
 Issue 3's bars: refined ransac_pca (after translate + rotate) reaches median 3D IoU >= 0.5 with masks
 and box-only, and box-only its share of IoU >= 0.5 is at least 15 points above tight_pca_baseline's;
-sparse depth is reported too. The share bar is met. The median bars are not met on every set yet
-(measured on `--preset eval` scenes: masks 0.56 / 0.53 / 0.42 on seeds 11 / 5 / 7, box-only 0.46 / 0.44
-/ 0.36), so they are marked xfail with those figures rather than loosened; the regression floors below
-them are what CI holds the code to.
+sparse depth is reported too. The masks and share bars hold. The box-only median bar does not hold on
+every set (measured on `--preset eval` scenes: 0.45 / 0.48 / 0.52 on seeds 7 / 11 / 5; seed 7 is this
+session's set), so it is marked xfail with those figures rather than loosened; the regression floors
+below are what CI holds the code to.
 """
 
 from __future__ import annotations
@@ -24,14 +24,12 @@ def evals(workspaces):
     return {name: evaluate_candidates(ws) for name, ws in workspaces.items()}
 
 
-@pytest.mark.xfail(reason="issue 3 bar not met on every set: refined ransac_pca median 0.42 on this seed-7 set "
-                          "(0.56 / 0.53 on seeds 11 / 5)", strict=False)
 def test_issue_bar_median_with_masks(evals):
     assert _row(evals["masks"], "ransac_pca")["median_iou"] >= 0.5
 
 
-@pytest.mark.xfail(reason="issue 3 bar not met: refined box-only ransac_pca median 0.36-0.46 on eval synth sets",
-                   strict=False)
+@pytest.mark.xfail(reason="issue 3 bar not met on every set: refined box-only ransac_pca median 0.45 on this "
+                          "seed-7 set (0.48 / 0.52 on seeds 11 / 5)", strict=False)
 def test_issue_bar_median_box_only(evals):
     assert _row(evals["box_only"], "ransac_pca")["median_iou"] >= 0.5
 
@@ -46,9 +44,9 @@ def test_box_only_share_of_iou50_beats_the_baseline_by_15_points(workspaces, eva
 def test_regression_floors(evals):
     """Below the issue's bars, above what the code reaches today minus noise: catches regressions."""
     masks, box, sparse = (_row(evals[k], "ransac_pca") for k in ("masks", "box_only", "sparse"))
-    assert masks["n"] >= 60 and masks["median_iou"] >= 0.38 and masks["acc25"] >= 0.75, masks
-    assert box["median_iou"] >= 0.30 and box["acc25"] >= 0.55, box
-    assert sparse["n"] > 0 and sparse["median_iou"] >= 0.4, sparse
+    assert masks["n"] >= 60 and masks["median_iou"] >= 0.55 and masks["acc25"] >= 0.8, masks
+    assert box["median_iou"] >= 0.40 and box["acc25"] >= 0.6, box
+    assert sparse["n"] > 0 and sparse["median_iou"] >= 0.48, sparse
     for ev in evals.values():
         assert _row(ev, "ransac_pca")["acc50"] > _row(ev, "tight_pca_baseline")["acc50"]
         assert set(ev["best_of"]) == {"raw", "translated", "rotated"}
