@@ -14,8 +14,8 @@ from datagen.geometry.camera import project_boxes
 from datagen.geometry.iou import iou_3d
 from datagen.lifting.refine_config import RotateConfig, TranslateConfig
 from datagen.lifting.translate import (
+    _box_clouds,
     _grid_terms,
-    _local,
     _prepare,
     _projected_xyxy,
     box_fit_loss,
@@ -91,7 +91,7 @@ def test_grid_losses_are_one_vectorised_call_equal_to_single_evaluations() -> No
     cfg = TranslateConfig()
     c0 = perturbed_start(s, 0.2, 7)
     args = _prepare(s["dims"], s["R"], s["anchors"], s["points"], s["box2d"], K, cfg)
-    local = (_local(args[2], args[1]), _local(args[3], args[1]))
+    local = _box_clouds(args[2], args[3], args[1], cfg)
     grid_u, grid = _grid_terms(c0, np.linspace(-1.0, 1.0, cfg.grid_steps), args, local, cfg, IMG)
     assert grid_u.shape == (125, 3) and grid["loss"].shape == (125,)
     centers = c0 + (grid_u * 0.5 * local_extents(s["dims"])) @ s["R"].T
@@ -257,6 +257,7 @@ def test_a_round_object_is_compared_through_its_cylinder_outline() -> None:
     yaw: the cylinder outline matches it at the GT (the cuboid's IoU is ~0.7), the optimum stays
     there, and the rotation does not search a yaw that changes nothing."""
     from datagen.geometry.boxes import cylinder_rim_points
+    from datagen.geometry.camera import corners_to_xyxy
     from datagen.lifting.rotate import optimize_rotation
 
     rng = np.random.default_rng(6)
@@ -264,9 +265,7 @@ def test_a_round_object_is_compared_through_its_cylinder_outline() -> None:
     a = np.arctan2(-c[2], -c[0]) + rng.uniform(-0.5 * np.pi, 0.5 * np.pi, 800)  # the near half
     pts = np.column_stack([c[0] + 0.2 * np.cos(a), c[1] + rng.uniform(-0.3, 0.3, 800), c[2] + 0.2 * np.sin(a)])
     anchors = pts[:256]
-    uv = (cylinder_rim_points(c, d, R, 64) @ K.T)
-    uv = uv[:, :2] / uv[:, 2:]
-    box2d = np.concatenate([uv.min(0), uv.max(0)])
+    box2d = corners_to_xyxy(cylinder_rim_points(c, d, R, 64), K)  # the silhouette's bounds
     any_gain = TranslateConfig(min_improvement=0.0)
     cyl = optimize_translation(c, d, R, anchors, pts, box2d, K, IMG, any_gain, "cylinder")
     cub = optimize_translation(c, d, R, anchors, pts, box2d, K, IMG, any_gain, "cuboid")

@@ -164,53 +164,57 @@ def _projected_xyxy(
 def _cloud_extremes(pq: np.ndarray, q: float) -> np.ndarray:
     """Robust extremes of the points along each box axis: (2, 3, G) = the q and 1 - q quantiles.
 
-    pq (3, G, P): points in box coordinates without the centre (as from :func:`_local`).
+    pq (3, G, P): points in box coordinates without the centre (as from :func:`_local`); with no
+    points (P = 0) the extremes are NaN, and the 3D terms skip L_tight.
     """
+    if pq.shape[-1] == 0:
+        return np.full((2, *pq.shape[:-1]), np.nan)
     return np.quantile(pq, [q, 1.0 - q], axis=-1)
 
 
-def _face_gap_phi(
-    lo: np.ndarray | float, hi: np.ndarray | float, cl: np.ndarray, h: float, tau2: float, cfg: TranslateConfig
-) -> tuple[np.ndarray, np.ndarray]:
-    """phi of the gap between one axis' visible face and the cloud's extreme on that side.
+def _faces_to_cloud(
+    ext: np.ndarray, cl: list[np.ndarray] | np.ndarray, h: np.ndarray, tau2: float, cfg: TranslateConfig
+) -> np.ndarray:
+    """L_tight of the faces-to-cloud reading: the mean over the visible faces of
+    phi(max(|gap| - b_t, 0)); 1 where no face is visible (the camera inside the box).
 
-    lo, hi: the cloud's robust extremes along the axis (box coordinates without the centre, m);
-    cl (...,) the centres' coordinate on the axis, h its half extent. The camera, at -cl, sees the
-    + face when cl < -h and the - face when cl > h; the face then lies h from the centre and the
-    cloud's extreme towards it lies at hi - cl (or cl - lo) from the centre. Returns
-    (phi(max(|gap| - b_t, 0)) where the face is visible else 0, visibility as 0/1), both (...,).
+    ext (2, 3, 1 | G) from :func:`_cloud_extremes`; cl: per axis k the centres' box coordinate,
+    arrays that broadcast together (the rows of a (3, G) array, or the separable grid's
+    (n, 1, 1), (1, n, 1), (1, 1, n)); h (3,) half extents. The camera, at -cl, sees the + face of
+    axis k when cl_k < -h_k and the - face when cl_k > h_k; that face lies h_k from the centre and
+    the cloud's extreme towards it at hi_k - cl_k (or cl_k - lo_k). Returns the broadcast shape.
     """
-    plus, minus = cl < -h, cl > h
-    gap = np.where(plus, h - (hi - cl), np.where(minus, h - (cl - lo), 0.0))
-    t = np.maximum(np.abs(gap) - cfg.tightness_buffer_m, 0.0)
-    vis = (plus | minus).astype(np.float64)
-    return vis * (t * t / (t * t + tau2)), vis
-
-
-def _faces_to_cloud(ext: np.ndarray, cl: np.ndarray, h: np.ndarray, tau2: float, cfg: TranslateConfig) -> np.ndarray:
-    """L_tight of the faces-to-cloud reading for G centres.
-
-    ext (2, 3, 1 | G) from :func:`_cloud_extremes`; cl (3, G) centres in box coordinates; h (3,)
-    half extents. The mean over the visible faces of :func:`_face_gap_phi`; 1 when none is visible
-    (the camera inside the box).
-    """
-    f = np.zeros(cl.shape[1])
-    n = np.zeros(cl.shape[1])
+    f, n = 0.0, 0.0
     for k in range(3):
-        fk, vk = _face_gap_phi(ext[0, k], ext[1, k], cl[k], float(h[k]), tau2, cfg)
-        f, n = f + fk, n + vk
+        lo, hi, c, hk = ext[0, k], ext[1, k], cl[k], float(h[k])
+        plus, minus = c < -hk, c > hk
+        gap = np.where(plus, hk - (hi - c), np.where(minus, hk - (c - lo), 0.0))
+        t = np.maximum(np.abs(gap) - cfg.tightness_buffer_m, 0.0)
+        vis = (plus | minus).astype(np.float64)
+        f, n = f + vis * (t * t / (t * t + tau2)), n + vis
     return np.where(n > 0, f / np.maximum(n, 1.0), 1.0)
 
 
+def _box_clouds(
+    anchors: np.ndarray, points: np.ndarray, R: np.ndarray, cfg: TranslateConfig
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """What the 3D terms need of the clouds for rotation R, computed once per R and reused by
+    every loss call: anchors and points in box coordinates (:func:`_local`) and the points'
+    robust extremes per box axis (:func:`_cloud_extremes`, for faces_to_cloud)."""
+    pq = _local(points, R)
+    return _local(anchors, R), pq, _cloud_extremes(pq, cfg.tightness_quantile)
+
+
 def _terms_3d(
-    aq: np.ndarray, pq: np.ndarray, c_loc: np.ndarray, h: np.ndarray, tau2: float, cfg: TranslateConfig
+    aq: np.ndarray, pq: np.ndarray, ext: np.ndarray, c_loc: np.ndarray, h: np.ndarray, tau2: float,
+    cfg: TranslateConfig,
 ) -> tuple[np.ndarray, np.ndarray]:
     """L_in and L_tight of G centres from box coordinates.
 
     aq (3, 1 | G, A), pq (3, 1 | G, P): anchors and points in box coordinates (without the
     centre), axis first so that the per-axis reductions are sums of three contiguous slices;
-    c_loc (G, 3) the centres in box coordinates; h (3,) half extents m; tau2 m^2.
-    Returns (l_in (G,), l_tight (G,)).
+    ext (2, 3, 1 | G) the points' extremes (:func:`_box_clouds`); c_loc (G, 3) the centres in box
+    coordinates; h (3,) half extents m; tau2 m^2. Returns (l_in (G,), l_tight (G,)).
     """
     G = c_loc.shape[0]
     cl = c_loc.T[:, :, None]  # (3, G, 1)
@@ -221,7 +225,7 @@ def _terms_3d(
     else:
         l_in = np.zeros(G)
     if pq.shape[-1] and cfg.tightness == "faces_to_cloud":
-        l_tight = _faces_to_cloud(_cloud_extremes(pq, cfg.tightness_quantile), cl[..., 0], h, tau2, cfg)
+        l_tight = _faces_to_cloud(ext, cl[..., 0], h, tau2, cfg)
     elif pq.shape[-1]:
         q = pq - cl
         o = np.maximum(np.abs(q) - hc, 0.0)
@@ -240,13 +244,15 @@ def _terms_3d(
 
 
 def _terms_3d_grid(
-    aq: np.ndarray, pq: np.ndarray, cl: list[np.ndarray], h: np.ndarray, tau2: float, cfg: TranslateConfig
+    aq: np.ndarray, pq: np.ndarray, ext: np.ndarray, cl: list[np.ndarray], h: np.ndarray, tau2: float,
+    cfg: TranslateConfig,
 ) -> tuple[np.ndarray, np.ndarray]:
     """:func:`_terms_3d` on a separable grid, the same formulas per axis.
 
-    aq (3, A), pq (3, P); cl: per axis k the grid's n box coordinates, shaped (n, 1, 1, 1),
-    (1, n, 1, 1), (1, 1, n, 1). Each axis' work is done on its own (n, N) offsets and only the
-    sums are formed over the n^3 centres. Returns (l_in, l_tight), each (n, n, n).
+    aq (3, A), pq (3, P); ext (2, 3, 1) the points' extremes; cl: per axis k the grid's n box
+    coordinates, shaped (n, 1, 1, 1), (1, n, 1, 1), (1, 1, n, 1). Each axis' work is done on its
+    own (n, N) offsets and only the sums are formed over the n^3 centres. Returns (l_in, l_tight),
+    each (n, n, n).
     """
     batch = np.broadcast_shapes(*(c.shape[:-1] for c in cl))
     if aq.shape[-1]:
@@ -258,11 +264,7 @@ def _terms_3d_grid(
     else:
         l_in = np.zeros(batch)
     if pq.shape[-1] and cfg.tightness == "faces_to_cloud":
-        ext = _cloud_extremes(pq[:, None, :], cfg.tightness_quantile)  # (2, 3, 1)
-        per_axis = [_face_gap_phi(ext[0, k, 0], ext[1, k, 0], cl[k][..., 0], h[k], tau2, cfg) for k in range(3)]
-        n_vis = sum(v for _, v in per_axis)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            l_tight = np.where(n_vis > 0, sum(f for f, _ in per_axis) / np.maximum(n_vis, 1), 1.0)
+        l_tight = _faces_to_cloud(ext, [c[..., 0] for c in cl], h, tau2, cfg)
     elif pq.shape[-1]:
         over2, perp2 = [], []
         for k in range(3):
@@ -322,20 +324,20 @@ def _loss_terms(
     K: np.ndarray,
     cfg: TranslateConfig,
     image_size: ImageSize,
-    local: tuple[np.ndarray, np.ndarray] | None = None,
+    local: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
     with_iou: bool = True,
     shape: Shape = "cuboid",
 ) -> dict[str, np.ndarray]:
     """The loss terms of G boxes sharing dims; anchors and points already subsampled.
 
     centers (G, 3) m, dims (3,), R (3, 3) or (G, 3, 3); local: the anchors and points in box
-    coordinates from :func:`_local` when the caller reuses them across calls. Returns a dict of
-    (G,) arrays: l_in, l_tight, l3d, l2d, loss and (with_iou) iou2d.
+    coordinates and the points' extremes from :func:`_box_clouds` when the caller reuses them
+    across calls. Returns a dict of (G,) arrays: l_in, l_tight, l3d, l2d, loss and (with_iou) iou2d.
     """
     # Box coordinates by linearity, (x - c) R = x R - c R, so the clouds are rotated once per R.
     c_loc = centers @ R if R.ndim == 2 else np.einsum("gk,gkj->gj", centers, R)  # (G, 3)
-    aq, pq = local if local is not None else (_local(anchors, R), _local(points, R))
-    l_in, l_tight = _terms_3d(aq, pq, c_loc, 0.5 * local_extents(dims), _tau2(dims, cfg), cfg)
+    aq, pq, ext = local if local is not None else _box_clouds(anchors, points, R, cfg)
+    l_in, l_tight = _terms_3d(aq, pq, ext, c_loc, 0.5 * local_extents(dims), _tau2(dims, cfg), cfg)
     return _finish(l_in, l_tight, centers, dims, R, box2d_xyxy, K, cfg, image_size, with_iou, shape)
 
 
@@ -343,7 +345,7 @@ def _grid_terms(
     c0: np.ndarray,
     ticks: np.ndarray,
     args: tuple,
-    local: tuple[np.ndarray, np.ndarray],
+    local: tuple[np.ndarray, np.ndarray, np.ndarray],
     cfg: TranslateConfig,
     image_size: ImageSize,
     shape: Shape = "cuboid",
@@ -360,8 +362,8 @@ def _grid_terms(
     n = ticks.shape[0]
     c0_loc = c0 @ R
     cl = [(c0_loc[k] + ticks * h[k]).reshape([n if j == k else 1 for j in range(3)] + [1]) for k in range(3)]
-    aq, pq = (x.reshape(3, -1) for x in local)
-    l_in, l_tight = _terms_3d_grid(aq, pq, cl, h, _tau2(dims, cfg), cfg)
+    aq, pq = (x.reshape(3, -1) for x in local[:2])
+    l_in, l_tight = _terms_3d_grid(aq, pq, local[2], cl, h, _tau2(dims, cfg), cfg)
     grid_u = np.stack(np.meshgrid(ticks, ticks, ticks, indexing="ij"), -1).reshape(-1, 3)
     centers = c0 + (grid_u * h) @ R.T
     terms = _finish(l_in.reshape(-1), l_tight.reshape(-1), centers, dims, R, args[4], args[5], cfg, image_size, False,
@@ -537,7 +539,7 @@ def _lbfgs(
     u0: np.ndarray,
     max_iter: int,
     args: tuple,
-    local: tuple[np.ndarray, np.ndarray],
+    local: tuple[np.ndarray, np.ndarray, np.ndarray],
     cfg: TranslateConfig,
     image_size: ImageSize,
     shape: Shape = "cuboid",
@@ -600,7 +602,7 @@ def refine_center(
     loss); the start is returned when the optimiser does not improve on it.
     """
     args = _prepare(dims, R, anchors, points, box2d_xyxy, K, cfg)
-    local = (_local(args[2], args[1]), _local(args[3], args[1]))
+    local = _box_clouds(args[2], args[3], args[1], cfg)
     c0 = np.asarray(center, dtype=np.float64).reshape(3)
     f0 = loss_at_start
     if f0 is None:
@@ -636,7 +638,7 @@ def optimize_translation(
     c_in = np.asarray(center, dtype=np.float64).reshape(3)
     h = 0.5 * local_extents(dims_)
     diag: dict[str, float] = {}
-    local = (_local(args[2], R_), _local(args[3], R_))
+    local = _box_clouds(args[2], args[3], R_, cfg)
 
     def terms(c: np.ndarray) -> dict[str, np.ndarray]:
         return _loss_terms(np.atleast_2d(c), *args, cfg, image_size, local=local, shape=shape)
