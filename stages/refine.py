@@ -26,9 +26,7 @@ register_section("rotate", RotateConfig)
 
 def outline_shape(candidate: dict) -> str:
     """"cylinder" for a candidate its generator fitted as round (diagnostic ``round`` = 1), else "cuboid"."""
-    diag = candidate.get("diagnostics") or {}
-    diag = dict(diag) if not isinstance(diag, dict) else diag
-    return "cylinder" if diag.get("round", 0.0) >= 0.5 else "cuboid"
+    return "cylinder" if dict(candidate.get("diagnostics") or {}).get("round", 0.0) >= 0.5 else "cuboid"
 
 
 class _RefineStage(ShardStage):

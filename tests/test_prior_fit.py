@@ -17,10 +17,11 @@ import numpy as np
 import pyarrow as pa
 import pytest
 
-from datagen.geometry import gravity_aligned_frame, gravity_from_roll_pitch, iou_3d, upright_rotation
+from datagen.geometry import gravity_aligned_frame, gravity_from_roll_pitch, iou_3d, project_points, upright_rotation
 from datagen.lifting import ObjectPoints, RansacPcaConfig, fit_ransac_pca
 from datagen.lifting.prior_fit import fit_prior_box, prior_ranges, ray_box_entry
 from datagen.lifting.prior_fit_config import PriorFitConfig
+from tests.test_ransac_pca import _box_face_points
 
 REPO = Path(__file__).resolve().parents[1]
 FEW_POINTS = 100
@@ -43,25 +44,13 @@ def _scene_of_one_box(dims, yaw_deg, center_w, faces, K, size, n_per_face=400, s
     '-z', 'top' of the box's local frame; K (3, 3) px, size (w, h) px. Returns (points (N, 3) m
     camera frame, depth (h, w) m of every box face seen, box2d (4,) px, center (3,), R (3, 3), g (3,)).
     """
-    rng = np.random.default_rng(seed)
     g = gravity_from_roll_pitch(0.0, np.deg2rad(15.0))
     Rw = gravity_aligned_frame(g)
     center = Rw.T @ np.asarray(center_w, dtype=np.float64)
     R = upright_rotation(g, np.deg2rad(yaw_deg))
-    W, H, L = dims
-    ext = np.array([L, H, W])
-    pts = []
-    for f in faces:
-        p = (rng.random((n_per_face, 3)) - 0.5) * ext
-        if f == "top":
-            p[:, 1] = -H / 2
-        else:
-            ax = {"x": 0, "z": 2}[f[1]]
-            p[:, ax] = (0.5 if f[0] == "+" else -0.5) * ext[ax]
-        pts.append(p)
-    P = np.concatenate(pts) @ R.T + center
-    uv = P @ K.T
-    uv = uv[:, :2] / uv[:, 2:]
+    P = _box_face_points(np.asarray(dims, dtype=np.float64), np.deg2rad(yaw_deg), g, center, faces, n_per_face, 0.0,
+                         np.random.default_rng(seed))
+    uv = project_points(P, K)
     w, h = size
     depth = np.zeros((h, w), dtype=np.float32)
     ij = np.round(uv).astype(int)

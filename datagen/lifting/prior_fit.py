@@ -45,10 +45,9 @@ from typing import Any
 import numpy as np
 
 from datagen.geometry.camera import corners_to_xyxy
-from datagen.geometry.gravity import gravity_aligned_frame
 from datagen.lifting.object_points import ObjectPoints
 from datagen.lifting.prior_fit_config import PriorFitConfig
-from datagen.lifting.ransac_pca import FitResult, footprint_box, rectangle_fit_scores
+from datagen.lifting.ransac_pca import FitResult, footprint_box, gravity_frame_points, rectangle_fit_scores
 
 __all__ = ["PriorFitConfig", "fit_prior_box", "placement_losses", "prior_ranges", "ray_box_entry"]
 
@@ -356,18 +355,10 @@ def fit_prior_box(
     floor_contact, n_placements, n_fit_points, n_free_rays.
     Raises ValueError with fewer than 3 points or a malformed prior.
     """
-    g = np.asarray(gravity, dtype=np.float64)
-    g = g / np.linalg.norm(g)
     K = np.asarray(K, dtype=np.float64)
     box = np.asarray(box2d_xyxy, dtype=np.float64)
     mn, mx = prior_ranges(prior)
-    P = np.asarray(obj.points, dtype=np.float64)
-    if P.shape[0] < 3:
-        raise ValueError(f"too few points: {P.shape[0]} for prior_fit")
-    if P.shape[0] > cfg.max_points:
-        P = P[rng.choice(P.shape[0], cfg.max_points, replace=False)]
-    Rw = gravity_aligned_frame(g)
-    Pw = P @ Rw.T
+    g, P, Rw, Pw = gravity_frame_points(obj, gravity, cfg.max_points, rng, "prior_fit")
     r = np.linalg.norm(P, axis=1)
     eps = cfg.inlier_m + cfg.inlier_rel * r
     dist = float(np.median(r))

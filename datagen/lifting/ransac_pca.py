@@ -53,7 +53,10 @@ from datagen.geometry.gravity import gravity_aligned_frame, upright_rotation
 from datagen.lifting.config import RansacPcaConfig
 from datagen.lifting.object_points import ObjectPoints
 
-__all__ = ["FitResult", "fit_footprint_circle", "fit_ransac_pca", "footprint_box", "rectangle_fit_scores"]
+__all__ = [
+    "FitResult", "fit_footprint_circle", "fit_ransac_pca", "footprint_box", "gravity_frame_points",
+    "rectangle_fit_scores",
+]
 
 
 @dataclass
@@ -65,6 +68,27 @@ class FitResult:
     dimensions: np.ndarray
     R: np.ndarray
     diagnostics: dict[str, float] = field(default_factory=dict)
+
+
+def gravity_frame_points(
+    obj: ObjectPoints, gravity: np.ndarray, max_points: int, rng: np.random.Generator, generator: str
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """An upright fitter's inputs: the object's points, subsampled, in the gravity-aligned frame.
+
+    gravity (3,) down in the camera frame (any length); at most max_points points are kept (a
+    random subset). Returns (unit gravity (3,), points P (N, 3) m camera frame, Rw (3, 3)
+    world_from_cam, Pw = P in the gravity-aligned frame (N, 3) m). Raises ValueError("too few
+    points: ...") below 3 points, naming the generator.
+    """
+    g = np.asarray(gravity, dtype=np.float64)
+    g = g / np.linalg.norm(g)
+    P = np.asarray(obj.points, dtype=np.float64)
+    if P.shape[0] < 3:
+        raise ValueError(f"too few points: {P.shape[0]} for {generator}")
+    if P.shape[0] > max_points:
+        P = P[rng.choice(P.shape[0], max_points, replace=False)]
+    Rw = gravity_aligned_frame(g)
+    return g, P, Rw, P @ Rw.T
 
 
 def _rotate_uv(xz: np.ndarray, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -97,7 +121,13 @@ def rectangle_fit_scores(xz: np.ndarray, theta: np.ndarray, eps: float, q: float
         np.minimum(np.abs(u - ulo[:, None]), np.abs(uhi[:, None] - u)),
         np.minimum(np.abs(v - vlo[:, None]), np.abs(vhi[:, None] - v)),
     )
-    return np.clip(1.0 - e / eps, 0.0, None).sum(axis=1)
+    return _soft_inlier_score(e, eps)
+
+
+def _soft_inlier_score(e: np.ndarray, eps: float) -> np.ndarray:
+    """Sum over the last axis of max(0, 1 - e / eps): distances e m to a model (rectangle edges or
+    circle) scored so that both models are compared on the same scale."""
+    return np.clip(1.0 - e / eps, 0.0, None).sum(axis=-1)
 
 
 def fit_footprint_circle(
@@ -128,7 +158,7 @@ def fit_footprint_circle(
     if r.size == 0:
         return None
     res = np.abs(np.linalg.norm(xz[None] - cen[:, None], axis=2) - r[:, None])  # (M, N)
-    scores = np.clip(1.0 - res / eps, 0.0, None).sum(1)
+    scores = _soft_inlier_score(res, eps)
     k = int(np.argmax(scores))
     c0, r0 = cen[k].copy(), float(r[k])
     inl = res[k] < eps
@@ -141,7 +171,7 @@ def fit_footprint_circle(
     if not (np.all(np.isfinite(c0)) and 0.0 < r0 <= max_radius):
         c0, r0 = cen[k].copy(), float(r[k])
     e = np.abs(np.linalg.norm(xz - c0, axis=1) - r0)
-    score = float(np.clip(1.0 - e / eps, 0.0, None).sum())
+    score = float(_soft_inlier_score(e, eps))
     ang = np.sort(np.arctan2(*(xz[e < eps] - c0).T[::-1]))
     if ang.size < 2:
         return c0, r0, score, 0.0
@@ -163,11 +193,10 @@ def _circle_fits_2d_box(
         return True
     a = np.linspace(0.0, 2.0 * np.pi, 48, endpoint=False)
     ring = np.column_stack([center_xz[0] + radius * np.cos(a), np.full(a.size, y), center_xz[1] + radius * np.sin(a)])
-    pc = ring @ Rw  # world -> camera (row-vector form of Rw.T x_w)
-    if np.any(pc[:, 2] <= 0.05):
+    xyxy = corners_to_xyxy(ring @ Rw, obj.K, 0.05)  # world -> camera: row-vector form of Rw.T x_w
+    if not np.all(np.isfinite(xyxy)):
         return False
-    u = obj.K[0, 0] * pc[:, 0] / pc[:, 2] + obj.K[0, 2]
-    u0, u1 = max(float(u.min()), 0.0), min(float(u.max()), obj.image_size[0] - 1.0)
+    u0, u1 = max(float(xyxy[0]), 0.0), min(float(xyxy[2]), obj.image_size[0] - 1.0)
     b = np.asarray(obj.box_xyxy, dtype=np.float64)
     bw = min(b[2], obj.image_size[0] - 1.0) - max(b[0], 0.0)
     return (u1 - u0) <= cfg.round_max_width_ratio * bw + cfg.frustum_tol_px
@@ -309,15 +338,7 @@ def fit_ransac_pca(
     circle's square was taken, step 2b), circle_vs_rectangle (their score ratio),
     boundary_margin_m (step 2c's growth per side).
     """
-    g = np.asarray(gravity, dtype=np.float64)
-    g = g / np.linalg.norm(g)
-    P = np.asarray(obj.points, dtype=np.float64)
-    if P.shape[0] < 3:
-        raise ValueError(f"too few points: {P.shape[0]} for ransac_pca")
-    if P.shape[0] > cfg.max_points:
-        P = P[rng.choice(P.shape[0], cfg.max_points, replace=False)]
-    Rw = gravity_aligned_frame(g)
-    Pw = P @ Rw.T
+    g, P, Rw, Pw = gravity_frame_points(obj, gravity, cfg.max_points, rng, "ransac_pca")
     xz = Pw[:, [0, 2]]
     n = xz.shape[0]
 
@@ -372,8 +393,9 @@ def fit_ransac_pca(
             beyond = np.hypot(*cen) > float(np.median(np.hypot(xz[:, 0], xz[:, 1])))
             if (circle_ratio >= cfg.round_score_ratio and span >= cfg.round_min_span_deg and beyond
                     and _circle_fits_2d_box(Rw, cen, rad, 0.5 * (y_top + y_bot), obj, cfg)):
-                cu, cv = (_rotate_uv(cen[None], np.array([theta]))[i][0, 0] for i in range(2))
-                lo, hi = np.array([cu - rad, cv - rad]), np.array([cu + rad, cv + rad])
+                cu, cv = _rotate_uv(cen[None], np.array([theta]))
+                c_uv = np.array([cu[0, 0], cv[0, 0]])
+                lo, hi = c_uv - rad, c_uv + rad
                 is_round = 1.0
 
     # The outermost points lie boundary_px inside the object's outline (erosion, dropped edge
