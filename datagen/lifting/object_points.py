@@ -336,17 +336,18 @@ def _support_plane(
 
 def _outside_depths(
     depth: np.ndarray, bounds: tuple[int, int, int, int], s: int, gh: int, gw: int, gap: int
-) -> list[np.ndarray | None]:
+) -> list[tuple[np.ndarray, np.ndarray, np.ndarray] | None]:
     """Depth just outside each side of the crop, next to each grid cell of that side.
 
     depth (H, W) the full map, bounds (x0, y0, x1, y1) the crop, s the grid stride. For the sides
-    (top, bottom, left, right): (gh or gw,) m, the median valid depth in a 2 px deep strip
-    starting ``gap`` px outside the side, 3 px wide around the cell's row / column (NaN where
-    none is valid); None for a side on the image border.
+    (top, bottom, left, right): (z, col, row), each (gh or gw,): z m the median valid depth in a
+    2 px deep strip starting ``gap`` px outside the side, 3 px wide around the cell's row /
+    column (NaN where none is valid), and the full-image pixel of the strip's first sample;
+    None for a side on the image border.
     """
     H, W = depth.shape
     x0, y0, x1, y1 = bounds
-    out: list[np.ndarray | None] = []
+    out: list[tuple[np.ndarray, np.ndarray, np.ndarray] | None] = []
     cols = np.clip(x0 + np.arange(gw) * s, 0, W - 1)
     rows = np.clip(y0 + np.arange(gh) * s, 0, H - 1)
     o = np.arange(-1, 2)
@@ -356,21 +357,25 @@ def _outside_depths(
             ok = r0 >= 0
             rr = np.array([r0, r0 - 1])
             idx = (np.clip(rr, 0, H - 1)[None, :, None], np.clip(cols[:, None, None] + o, 0, W - 1))
+            px = (cols, np.full(gw, r0))
         elif side == 1:
             r0 = y1 - 1 + gap + 1
             ok = r0 <= H - 1
             rr = np.array([r0, r0 + 1])
             idx = (np.clip(rr, 0, H - 1)[None, :, None], np.clip(cols[:, None, None] + o, 0, W - 1))
+            px = (cols, np.full(gw, r0))
         elif side == 2:
             c0 = x0 - gap - 1
             ok = c0 >= 0
             cc = np.array([c0, c0 - 1])
             idx = (np.clip(rows[:, None, None] + o, 0, H - 1), np.clip(cc, 0, W - 1)[None, :, None])
+            px = (np.full(gh, c0), rows)
         else:
             c0 = x1 - 1 + gap + 1
             ok = c0 <= W - 1
             cc = np.array([c0, c0 + 1])
             idx = (np.clip(rows[:, None, None] + o, 0, H - 1), np.clip(cc, 0, W - 1)[None, :, None])
+            px = (np.full(gh, c0), rows)
         if not ok:
             out.append(None)
             continue
@@ -378,7 +383,7 @@ def _outside_depths(
         v = np.where(np.isfinite(v) & (v > 0), v, np.nan)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN strips
-            out.append(np.nanmedian(v, axis=1))
+            out.append((np.nanmedian(v, axis=1), *px))
     return out
 
 
@@ -542,17 +547,10 @@ def _region_leak(
     Kf = K_crop.copy()
     Kf[0, 2] += x0
     Kf[1, 2] += y0
-    # Pixel (col, row) of each side's outside samples, as _outside_depths reads them.
-    x1, y1 = bounds[2], bounds[3]
-    cols, rows = np.arange(gw) * s + x0, np.arange(gh) * s + y0
-    gap = cfg.leak_gap_px
-    sample_px = [
-        (cols, np.full(gw, y0 - gap - 1)), (cols, np.full(gw, y1 - 1 + gap + 1)),
-        (np.full(gh, x0 - gap - 1), rows), (np.full(gh, x1 - 1 + gap + 1), rows),
-    ]
-    for side, zo in enumerate(outs):
-        if zo is None:
+    for side, out in enumerate(outs):
+        if out is None:
             continue
+        zo, o_col, o_row = out
         for k in range(min(nb, gh if side < 2 else gw)):
             if side == 0:
                 lab_k, z_k = lab[k], z[k]
@@ -570,8 +568,7 @@ def _region_leak(
             cont = np.isfinite(zo) & (np.abs(zo - z_k) <= thr)
             if plane is not None and np.any(cont):
                 # The outside sample's 3D point: on the support plane is no continuation.
-                ii, jj = (np.asarray(a, dtype=np.float64) for a in sample_px[side])
-                X = np.stack([(ii - Kf[0, 2]) / Kf[0, 0] * zo, (jj - Kf[1, 2]) / Kf[1, 1] * zo, zo], 1)
+                X = np.stack([(o_col - Kf[0, 2]) / Kf[0, 0] * zo, (o_row - Kf[1, 2]) / Kf[1, 1] * zo, zo], 1)
                 with np.errstate(invalid="ignore"):
                     on_plane = np.abs(X @ plane[0] - plane[1]) < 2 * cfg.support_band_m
                 cont &= ~on_plane
