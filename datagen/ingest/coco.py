@@ -9,21 +9,20 @@ from __future__ import annotations
 import os
 import posixpath
 from pathlib import Path
+from typing import Any
 from urllib.parse import urlparse
 
 from datagen.config import Config
 from datagen.ingest.categories import Vocabulary, category_rows
 from datagen.ingest.images import VERIFY_MODES, ImageRecord, check_image_file
 from datagen.ingest.jsonstream import JsonStream
-from datagen.ingest.masks import MaskError, segmentation_to_rle
 from datagen.ingest.pipeline import (
-    AnnotationBuffer,
-    ImageIndex,
-    image_and_category,
+    AnnotationFormat,
     iter_dicts,
     map_category_ids,
     read_categories,
     stage_images,
+    stream_annotations,
 )
 from datagen.ingest.report import IngestFormatError, IngestReport, RssMonitor
 from datagen.ingest.transaction import CommitResult, Transaction
@@ -85,55 +84,17 @@ def _coco_images(
         )
 
 
-def _coco_annotations(
-    stream: JsonStream, txn: Transaction, index: ImageIndex, catmap: dict[str, str], no_masks: bool
-) -> None:
-    """Stream annotations into the buffer. Per-record work is only what needs the record itself
-    (lookups, the mask conversion); the box checks run per flush in numpy."""
-    buf = AnnotationBuffer(txn, "xywh")
-    rows, limit = buf.rows, buf.limit
-    append = rows.append
-    sizes, skipped = index.sizes, index.skipped
-    prefix = txn.source + ":"
-    error = txn.error
-    seen = malformed = 0
-    for i, rec in iter_dicts(stream, "annotations"):
-        seen += 1
-        aid, sid, bbox = rec.get("id"), rec.get("image_id"), rec.get("bbox")
-        if aid is None or sid is None:
-            malformed += 1
-            label = aid if aid is not None else f"[{i}]"
-            error(f"{prefix}{label}", "malformed_annotation", f"annotation {label}: needs id and image_id")
-            continue
-        aid, sid = str(aid), str(sid)
-        key = prefix + aid
-        found = image_and_category(rec, key, aid, sid, sizes, skipped, catmap, error)
-        if found is None:
-            continue
-        wh, cat = found
-        if type(bbox) is not list or len(bbox) != 4:
-            if bbox is None:
-                malformed += 1
-            error(key, "invalid_bbox", f"annotation {aid} (image {sid}): bbox {bbox!r} is not [x, y, w, h]")
-            continue
-        rle = None
-        if not no_masks:
-            seg = rec.get("segmentation")
-            if seg:
-                try:
-                    rle = segmentation_to_rle(seg, wh[1], wh[0])
-                except (MaskError, TypeError, ValueError) as e:
-                    error(key, "invalid_mask", f"annotation {aid} (image {sid}): invalid segmentation: {e}")
-                    continue
-        append((i, key, aid, sid, cat, bbox, rec.get("area"), bool(rec.get("iscrowd")), rle, wh, None))
-        if len(rows) >= limit:
-            buf.flush()
-    buf.flush()
-    if seen and malformed == seen:
-        raise IngestFormatError(
-            f"{stream.path}: none of the {seen} annotations has id, image_id and bbox; "
-            f"not a {stream.expected} file"
-        )
+def _coco_box(rec: dict) -> tuple[Any, str | None, bool]:
+    bbox = rec.get("bbox")
+    if type(bbox) is not list or len(bbox) != 4:
+        return None, f"bbox {bbox!r} is not [x, y, w, h]", bbox is None
+    return bbox, None, False
+
+
+COCO_ANNOTATIONS = AnnotationFormat(
+    box_format="xywh", needs="id and image_id", needs_all="id, image_id and bbox", box=_coco_box,
+    area=lambda rec: rec.get("area"),
+)
 
 
 def make_report(txn: Transaction, result: CommitResult, mon: RssMonitor) -> IngestReport:
@@ -194,7 +155,7 @@ def ingest_coco(
                 int(icfg.io_threads),
             )
             check_images_seen(stream, counts, "id, file_name (or coco_url), width and height")
-            _coco_annotations(stream, txn, index, catmap, no_masks)
+            stream_annotations(stream, txn, index, catmap, no_masks, COCO_ANNOTATIONS)
             result = txn.commit(category_rows(source, txn.batch, new_cats))
             report = make_report(txn, result, mon)
     report.seconds, report.peak_rss_mb = mon.seconds, mon.peak_mb

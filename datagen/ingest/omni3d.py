@@ -16,16 +16,14 @@ from datagen.ingest.coco import _check_args, _is_int, check_images_seen, make_re
 from datagen.ingest.depth_files import DepthError, check_depth, depth_scale_of, find_depth
 from datagen.ingest.images import ImageRecord, check_image_file
 from datagen.ingest.jsonstream import JsonStream
-from datagen.ingest.masks import MaskError, segmentation_to_rle
 from datagen.ingest.pipeline import (
-    AnnotationBuffer,
-    ImageIndex,
-    image_and_category,
+    AnnotationFormat,
     iter_dicts,
     read_categories,
     stage_images,
+    stream_annotations,
 )
-from datagen.ingest.report import IngestFormatError, IngestReport, RssMonitor
+from datagen.ingest.report import IngestReport, RssMonitor
 from datagen.ingest.transaction import Transaction
 from datagen.store import Workspace
 
@@ -154,59 +152,15 @@ def _box2d(rec: dict) -> list | None:
     return None
 
 
-def _omni_annotations(
-    stream: JsonStream, txn: Transaction, index: ImageIndex, catmap: dict[str, str], no_masks: bool = False
-) -> None:
-    buf = AnnotationBuffer(txn, "xyxy")
-    rows, limit = buf.rows, buf.limit
-    append = rows.append
-    sizes, skipped = index.sizes, index.skipped
-    prefix = txn.source + ":"
-    error = txn.error
-    seen = malformed = 0
-    for i, rec in iter_dicts(stream, "annotations"):
-        seen += 1
-        aid, sid = rec.get("id"), rec.get("image_id")
-        if aid is None or sid is None or not any(k in rec for k in BOX_KEYS):
-            malformed += 1
-            label = aid if aid is not None else f"[{i}]"
-            error(
-                f"{prefix}{label}",
-                "malformed_annotation",
-                f"annotation {label}: needs id, image_id and a bbox2D",
-            )
-            continue
-        aid, sid = str(aid), str(sid)
-        key = prefix + aid
-        found = image_and_category(rec, key, aid, sid, sizes, skipped, catmap, error)
-        if found is None:
-            continue
-        wh, cat = found
-        box = _box2d(rec)
-        if box is None:
-            error(
-                key,
-                "invalid_bbox",
-                f"annotation {aid} (image {sid}): no known 2D box among {', '.join(BOX_KEYS)}",
-            )
-            continue
-        rle = None
-        seg = None if no_masks else rec.get("segmentation")
-        if seg:
-            try:
-                rle = segmentation_to_rle(seg, wh[1], wh[0])
-            except (MaskError, TypeError, ValueError) as e:
-                error(key, "invalid_mask", f"annotation {aid} (image {sid}): invalid segmentation: {e}")
-                continue
-        append((i, key, aid, sid, cat, box, None, bool(rec.get("iscrowd")), rle, wh, _gt_box(rec)))
-        if len(rows) >= limit:
-            buf.flush()
-    buf.flush()
-    if seen and malformed == seen:
-        raise IngestFormatError(
-            f"{stream.path}: none of the {seen} annotations has id, image_id and a bbox2D; "
-            f"not a {stream.expected} file"
-        )
+def _omni_box(rec: dict) -> tuple[Any, str | None, bool]:
+    box = _box2d(rec)
+    return box, (None if box is not None else f"no known 2D box among {', '.join(BOX_KEYS)}"), False
+
+
+OMNI3D_ANNOTATIONS = AnnotationFormat(
+    box_format="xyxy", needs="id, image_id and a bbox2D", needs_all="id, image_id and a bbox2D", box=_omni_box,
+    has_box_key=lambda rec: any(k in rec for k in BOX_KEYS), gt_box3d=_gt_box,
+)
 
 
 def ingest_omni3d(
@@ -241,7 +195,7 @@ def ingest_omni3d(
                 int(icfg.io_threads),
             )
             check_images_seen(stream, counts, "id, file_path, width and height")
-            _omni_annotations(stream, txn, index, catmap, no_masks)
+            stream_annotations(stream, txn, index, catmap, no_masks, OMNI3D_ANNOTATIONS)
             result = txn.commit(category_rows(source, txn.batch, new_cats))
             report = make_report(txn, result, mon)
     report.seconds, report.peak_rss_mb = mon.seconds, mon.peak_mb

@@ -16,6 +16,7 @@ import pyarrow as pa
 from datagen.ingest.categories import SourceCategory, Vocabulary
 from datagen.ingest.images import ImageRecord
 from datagen.ingest.jsonstream import JsonStream
+from datagen.ingest.masks import MaskError, segmentation_to_rle
 from datagen.ingest.report import IngestFormatError
 from datagen.ingest.transaction import GT_BOX_TYPE, STAGED_ANNOTATIONS, STAGED_IMAGES, Transaction
 
@@ -290,3 +291,74 @@ def image_and_category(rec: dict, key: str, aid: str, sid: str, sizes: dict, ski
         error(key, "unknown_category", f"annotation {aid} (image {sid}): unknown category id {rec.get('category_id')}")
         return None
     return wh, cat
+
+
+@dataclass(frozen=True)
+class AnnotationFormat:
+    """What sets one format's annotation records apart; :func:`stream_annotations` does the rest.
+
+    box_format: the buffer's "xywh" | "xyxy". needs / needs_all: what a record must hold, in the
+    per-record message and in the whole-file one. has_box_key(rec): False marks the record
+    malformed before any lookup. box(rec) -> (raw 2D box or None, the invalid_bbox message when
+    None, whether that record also counts as malformed). area(rec) (None: the box's) and
+    gt_box3d(rec) (None: no 3D box).
+    """
+
+    box_format: str
+    needs: str
+    needs_all: str
+    box: Callable[[dict], tuple[Any, str | None, bool]]
+    has_box_key: Callable[[dict], bool] = lambda rec: True
+    area: Callable[[dict], Any] = lambda rec: None
+    gt_box3d: Callable[[dict], Any] = lambda rec: None
+
+
+def stream_annotations(
+    stream: JsonStream, txn: Transaction, index: ImageIndex, catmap: dict[str, str], no_masks: bool,
+    fmt: AnnotationFormat,
+) -> None:
+    """Stream a file's annotations into the buffer. Per-record work is only what needs the record
+    itself (lookups, the mask conversion); the box checks run per flush in numpy. Raises
+    IngestFormatError when every record is malformed (the file is not this format)."""
+    buf = AnnotationBuffer(txn, fmt.box_format)
+    rows, limit = buf.rows, buf.limit
+    append = rows.append
+    sizes, skipped = index.sizes, index.skipped
+    prefix = txn.source + ":"
+    error = txn.error
+    seen = malformed = 0
+    for i, rec in iter_dicts(stream, "annotations"):
+        seen += 1
+        aid, sid = rec.get("id"), rec.get("image_id")
+        if aid is None or sid is None or not fmt.has_box_key(rec):
+            malformed += 1
+            label = aid if aid is not None else f"[{i}]"
+            error(f"{prefix}{label}", "malformed_annotation", f"annotation {label}: needs {fmt.needs}")
+            continue
+        aid, sid = str(aid), str(sid)
+        key = prefix + aid
+        found = image_and_category(rec, key, aid, sid, sizes, skipped, catmap, error)
+        if found is None:
+            continue
+        wh, cat = found
+        box, problem, box_malformed = fmt.box(rec)
+        if box is None:
+            malformed += box_malformed
+            error(key, "invalid_bbox", f"annotation {aid} (image {sid}): {problem}")
+            continue
+        rle = None
+        seg = None if no_masks else rec.get("segmentation")
+        if seg:
+            try:
+                rle = segmentation_to_rle(seg, wh[1], wh[0])
+            except (MaskError, TypeError, ValueError) as e:
+                error(key, "invalid_mask", f"annotation {aid} (image {sid}): invalid segmentation: {e}")
+                continue
+        append((i, key, aid, sid, cat, box, fmt.area(rec), bool(rec.get("iscrowd")), rle, wh, fmt.gt_box3d(rec)))
+        if len(rows) >= limit:
+            buf.flush()
+    buf.flush()
+    if seen and malformed == seen:
+        raise IngestFormatError(
+            f"{stream.path}: none of the {seen} annotations has {fmt.needs_all}; not a {stream.expected} file"
+        )
