@@ -39,6 +39,11 @@ class GeometryConfig(BaseModel):
     gravity_iterations: int = Field(256, description="RANSAC hypotheses for the floor plane")
     min_floor_inliers: int = Field(300, description="fewer floor inliers than this: assume an upright camera")
     gravity_stride: int = Field(4, description="pixel stride of the point cloud used for the floor fit")
+    floor_max_below_share: float | None = Field(
+        0.02, ge=0.0, le=1.0,
+        description="(ours) the floor is the lowest large surface: a plane with more than this share of the low points "
+        "under it is refused (a bed or table top filling the view); none: the plane with most inliers",
+    )
 
 
 register_section("geometry", GeometryConfig)
@@ -78,7 +83,7 @@ def save_depth_artifact(ws: Workspace, depth_m: np.ndarray) -> str:
 @register_stage
 class GeometryStage(ShardStage):
     name = "geometry"
-    version = 1
+    version = 2  # 2: the floor plane is the lowest large surface (floor_max_below_share)
     inputs = ("images", "image_sources")
     outputs = (GeometryRow,)
     config_section = "geometry"
@@ -130,7 +135,7 @@ class GeometryStage(ShardStage):
             normal, offset, n_in = fit_ground_plane_ransac(
                 pts, approx_down=approx, max_angle_deg=cfg.gravity_max_angle_deg,
                 distance_threshold=cfg.gravity_distance_m, iterations=cfg.gravity_iterations,
-                rng=rng_for(config.workspace.seed, image["image_id"]),
+                rng=rng_for(config.workspace.seed, image["image_id"]), max_below_share=cfg.floor_max_below_share,
             )
             inliers = int(n_in)
             if n_in >= cfg.min_floor_inliers and np.isfinite(offset):

@@ -132,3 +132,17 @@ def test_fit_ground_plane_ransac_respects_angle_limit() -> None:
     assert np.isnan(offset) and count == 0
     np.testing.assert_allclose(n, [0.0, 1.0, 0.0])
     assert fit_ground_plane_ransac(np.zeros((2, 3)))[2] == 0
+
+
+def test_fit_ground_plane_ransac_prefers_the_lowest_surface() -> None:
+    # A bed top (0.5 m above the floor) fills most of the view; a strip of floor shows around it.
+    # The top has more inliers; with max_below_share the floor under it wins.
+    rng = np.random.default_rng(5)
+    top = np.c_[rng.uniform(-1.0, 1.0, 5000), np.full(5000, 1.4 - 0.5), rng.uniform(2.0, 4.0, 5000)]
+    floor = np.c_[rng.uniform(-2.0, 2.0, 1500), np.full(1500, 1.4), rng.uniform(1.0, 1.9, 1500)]
+    pts = np.concatenate([top, floor]) + rng.normal(0.0, 0.005, (6500, 3))
+    _, off_top, _ = fit_ground_plane_ransac(pts, rng=0)
+    assert abs(off_top - 0.9) < 0.02  # most inliers: the top
+    n, off, count = fit_ground_plane_ransac(pts, rng=0, max_below_share=0.02)
+    assert abs(off - 1.4) < 0.02 and n[1] > 0.999
+    assert 1300 <= count <= 1600

@@ -302,6 +302,23 @@ def test_frustum_growth_brings_lost_legs_back_down_to_the_box_bottom() -> None:
     assert fit.diagnostics["frustum_bottom_m"] > 0.2
 
 
+def test_thin_side_grows_when_the_2d_box_allows_the_min_aspect_depth() -> None:
+    """Only a face is seen and the 2D box is the face's own outline (a headboard seen from behind
+    hides the bed): the depth is unknown. The face's top is just below the camera, so a hidden
+    depth of metres would overshoot the 2D box's top by a few px but the min_aspect depth would
+    not: the thin side grows (it stayed a 2 cm slab when the bound was probed at the growth limit)."""
+    rng = np.random.default_rng(10)
+    g = np.array([0.0, 1.0, 0.0])
+    face = np.array([0.02, 1.0, 1.0])
+    center = np.array([0.1, 0.6, 3.76])  # top 0.1 m below the camera, the face at z = 3.75
+    R = upright_rotation(g, 0.0)
+    P = _box_face_points(face, 0.0, g, center, ["-z"], 800, 0.003, rng)
+    cfg = RansacPcaConfig()
+    fit = fit_ransac_pca(_viewed(P, center, face, R), g, cfg, np.random.default_rng(0))
+    assert fit.diagnostics["grown_thin_side"] == 1.0
+    assert fit.dimensions[0] == pytest.approx(cfg.min_aspect * 1.0, rel=0.15)
+
+
 def test_frustum_growth_never_overshoots_the_2d_box() -> None:
     """A complete L-shaped view already fills the 2D box: nothing grows, and the thin-side prior
     does not push the projection past the box either."""

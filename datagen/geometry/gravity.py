@@ -113,6 +113,8 @@ def fit_ground_plane_ransac(
     rng: np.random.Generator | int | None = None,
     candidate_quantile: float = 0.5,
     max_score_points: int = 20000,
+    max_below_share: float | None = None,
+    below_margin_rel: float = 0.02,
 ) -> tuple[np.ndarray, float, int]:
     """RANSAC fit of the floor plane; its normal is a gravity estimate.
 
@@ -122,6 +124,11 @@ def fit_ground_plane_ransac(
     candidates whose normal is within ``max_angle_deg`` of approx_down and that lie below the
     camera; each is scored by the candidates within ``distance_threshold`` m (a random subset of
     at most ``max_score_points``). The best plane is refit to its inliers by least squares.
+
+    max_below_share: when given, the floor is the lowest large surface: a hypothesis with more
+    than this share of the scored points beyond it (farther from the camera than the plane by
+    3 x distance_threshold + below_margin_rel x depth, i.e. under the floor) is refused. Without
+    it, a large horizontal top (a bed, a table filling the view) can outscore the visible floor.
 
     rng: a Generator, a seed, or None (seed 0), so the result is deterministic.
     Returns (normal_down (3,), offset, inlier_count): the plane is normal_down . x = offset with
@@ -145,6 +152,8 @@ def fit_ground_plane_ransac(
         score_pts = cand[rng.choice(cand.shape[0], max_score_points, replace=False)]
 
     cos_max = np.cos(np.deg2rad(max_angle_deg))
+    # How far beyond a plane a point must lie to count as under it: noise grows with depth.
+    below_margin = 3.0 * distance_threshold + below_margin_rel * np.abs(score_pts[:, 2])
     best_n, best_o, best_score = None, 0.0, -1
     for s in range(0, iterations, 64):
         k = min(64, iterations - s)
@@ -160,9 +169,13 @@ def fit_ground_plane_ransac(
         if not np.any(ok):
             continue
         n, off = n[ok], off[ok]
-        score = (np.abs(score_pts @ n.T - off) < distance_threshold).sum(axis=0)
+        signed = score_pts @ n.T - off  # (S, k) > 0 beyond the plane
+        score = (np.abs(signed) < distance_threshold).sum(axis=0)
+        if max_below_share is not None:
+            below = (signed > below_margin[:, None]).mean(axis=0)
+            score = np.where(below <= max_below_share, score, -1)
         j = int(np.argmax(score))
-        if score[j] > best_score:
+        if score[j] > best_score and score[j] >= 0:
             best_n, best_o, best_score = n[j], float(off[j]), int(score[j])
     if best_n is None:
         return fail

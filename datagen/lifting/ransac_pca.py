@@ -310,13 +310,17 @@ def _frustum_growth(
         if not tot[ka] < best_l + cfg.frustum_reg * (best / ref).sum() - 1e-9:
             break
         best, best_l = cand[ka].copy(), float(la[ka])
-    # Which footprint sides does the box bound? Growing one to its limit must add edge loss.
+    lo_g = np.where(sgn < 0, lo - best[:2], lo)
+    hi_g = np.where(sgn > 0, hi + best[:2], hi)
+    # Which footprint sides does the box bound? Growing a side to ``min_aspect`` of the other (what
+    # step 5 would do) must add edge loss. Probing at the growth limit instead called almost every
+    # side bounded (far enough, any box overshoots), which left one-face views as slabs.
+    size_g = hi_g - lo_g
+    probe = np.maximum(cfg.min_aspect * size_g[::-1] - size_g, 0.0)
     far = np.repeat(best[None], 2, 0)
-    far[[0, 1], [0, 1]] = e_max[:2]
-    bounded = ((edge_loss(far) > best_l + 1e-6) & (e_max[:2] > 0)).astype(np.float64)
-    lo = np.where(sgn < 0, lo - best[:2], lo)
-    hi = np.where(sgn > 0, hi + best[:2], hi)
-    return lo, hi, y_bot + best[2], l0 - best_l, bounded
+    far[[0, 1], [0, 1]] += probe
+    bounded = ((edge_loss(far) > best_l + 1e-6) & (probe > 0) & (sgn != 0)).astype(np.float64)
+    return lo_g, hi_g, y_bot + best[2], l0 - best_l, bounded
 
 
 def fit_ransac_pca(
