@@ -68,9 +68,11 @@ class TranslateConfig(BaseModel):
     )
 
     min_improvement: float = Field(
-        0.03, ge=0.0,
+        0.06, ge=0.0,
         description="(ours) keep the input centre unless the optimum lowers the loss by at least this; small gains "
-        "are the loss's bias (measured: accepting all cost 0.04-0.07 median 3D IoU on synth)",
+        "are the loss's bias (measured on synth: accepting all cost 0.04-0.07 median 3D IoU; 0.03 -> 0.06 raised "
+        "the pooled mean 3D IoU by 0.004, most moves it still made on sensor depth were round objects pulled "
+        "towards the camera)",
     )
 
     # --- adaptive switch to height-based scaling
@@ -119,10 +121,11 @@ class RotateConfig(BaseModel):
         5, ge=0, description="(ours) offsets of a second grid spanning +-one coarse step around the best; 0 = none"
     )
     min_improvement: float = Field(
-        0.03,
+        0.06,
         ge=0.0,
         description="(ours) loss decrease a yaw change must bring to be kept; smaller gains traded good RANSAC "
-        "yaws for worse ones on synth (1e-4 raised the median yaw error from 1.9 to 7 degrees)",
+        "yaws for worse ones on synth (1e-4 raised the median yaw error from 1.9 to 7 degrees; at 0.03 chairs, "
+        "shelves and monitors with 0-3 degree errors were still turned by 5-18 degrees)",
     )
     retranslate: Literal["none", "lbfgs"] = Field(
         "lbfgs", description="(ours) re-optimise the centre (L-BFGS-B, no grid) at the chosen yaw"
