@@ -153,7 +153,7 @@ def fit_to_row(fit: FitResult, obj: dict, generator: str, pts: ObjectPoints, mod
 @register_stage
 class CandidatesStage(ShardStage):
     name = "candidates"
-    version = 3  # 2: round footprints, boundary compensation, per-side leak; 3: thin-side bound probe
+    version = 4  # 2: round footprints, boundary compensation, per-side leak; 3: thin-side bound probe; 4: holes
     after = ("geometry",)
     inputs = ("images", "geometry", "objects")
     outputs = (RawCandidateRow, ObjectPointsRow)

@@ -312,3 +312,26 @@ def test_leak_is_averaged_over_the_sides_a_region_touches() -> None:
     assert leak[1] == pytest.approx((155 / 160) / 4)
     assert leak[2] == 1.0
     assert hits[:, 1].sum() / tot[:, 1].sum() > 0.8
+
+
+def test_box_path_does_not_take_the_wall_seen_between_a_tables_legs() -> None:
+    """A table (top and four legs) 1 m in front of a wall: half of its box is the wall seen under
+    the top, large and central. That region touches no side of the box and everything around it
+    is nearer, so it is a hole and may not be chosen; without the rule it wins."""
+    w = h = 160
+    top = ([-0.6, 0.2, 3.0], [0.6, 0.24, 3.4])
+    legs = [([x0, 0.24, z0], [x0 + 0.08, 1.2, z0 + 0.08]) for x0 in (-0.6, 0.52) for z0 in (3.0, 3.32)]
+    d = _rays(w, h)
+    with np.errstate(divide="ignore"):
+        t_floor = np.where(d[..., 1] > 0, 1.2 / d[..., 1], np.inf)
+    parts = [_box_t(d, np.asarray(lo), np.asarray(hi)) for lo, hi in [top, *legs]]
+    T = np.stack([np.full((h, w), 4.0), t_floor, *parts])
+    depth = T.min(axis=0) + np.random.default_rng(0).normal(0, 0.003, (h, w))
+    box = _bbox(np.argmin(T, axis=0) >= 2)
+    g = np.array([0.0, 1.0, 0.0])
+    args = (depth.astype(np.float32), _K(w, h), box, None, None)
+    obj = extract_object_points(*args, ObjectPointsConfig(), np.random.default_rng(0), gravity=g, floor=(g, 1.2))
+    assert _inside(obj.points, [-0.6, 0.2, 3.0], [0.6, 1.2, 3.4], tol=0.05).mean() > 0.95
+    off = extract_object_points(*args, ObjectPointsConfig(exclude_holes=False), np.random.default_rng(0), gravity=g,
+                                floor=(g, 1.2))
+    assert _inside(off.points, [-0.6, 0.2, 3.0], [0.6, 1.2, 3.4], tol=0.05).mean() < 0.1

@@ -62,6 +62,16 @@ class ObjectPointsConfig(BaseModel):
         1.0, ge=0.0, description="box-only path: a candidate region set's score is multiplied by its bounding box's "
         "share of the 2D box to this power",
     )
+    exclude_holes: bool = Field(
+        True, description="(ours) box-only path: a region touching no side of the box and behind the surfaces around "
+        "it (background between a table's legs) may not be chosen as the object",
+    )
+    hole_ring_cells: int = Field(
+        2, ge=1, description="(ours) box-only path: width in grid cells of the ring whose depth a hole is compared with"
+    )
+    hole_min_nearer: float = Field(
+        0.3, ge=0.0, le=1.0, description="(ours) box-only path: a hole has at least this share of its ring nearer"
+    )
     leak_band_cells: int = Field(2, ge=1, description="box-only path: grid cells next to each side tested for leaks")
     leak_gap_px: int = Field(1, ge=0, description="box-only path: the outside depth is read this many px beyond a side")
     support_band_m: float = Field(

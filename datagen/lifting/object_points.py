@@ -32,7 +32,9 @@ the non-leaking big regions at a similar depth), scored by size x centrality x n
 (1 - leak)^leak_power x span^span_power. A region's leak is the mean over the box sides it
 touches of its share of cells there that run on outside: an object may run on across one side
 into something it touches without a depth step (a box standing on a table crosses the table's
-top side), background and occluders run on across every side they touch.
+top side), background and occluders run on across every side they touch. (c) A region that
+touches no side and lies behind the surfaces around it is a hole, background seen through the
+object (between a table's legs, under its top): it may not seed a set.
 
 Both are then cleaned the same way: statistical outlier removal (mean kNN distance), HDBSCAN on a
 random subsample with the labels carried to every point by its nearest clustered neighbour,
@@ -471,8 +473,19 @@ def _box_foreground(
         if sl is not None:
             r_lo[k], r_hi[k], c_lo[k], c_hi[k] = sl[0].start, sl[0].stop - 1, sl[1].start, sl[1].stop - 1
     c_cnt = c_share * cnt
+    # A region touching no side of the box and lying behind everything around it is background
+    # seen through the object (between a table's legs, through a chair's back): it may not seed.
+    seeds = np.flatnonzero(big)
+    if cfg.exclude_holes:
+        has_z = np.zeros((gh, gw), dtype=bool)
+        has_z[gi, gj] = True
+        nb = max(1, cfg.leak_band_cells)
+        at_side = (r_lo < nb) | (r_hi >= gh - nb) | (c_lo < nb) | (c_hi >= gw - nb)
+        hole = _hole_regions(lab, seeds, z, has_z, at_side, cfg)
+        if not np.all(hole[seeds]):
+            seeds = seeds[~hole[seeds]]
     best_score, sel_lab = -1.0, None
-    for seed in np.flatnonzero(big):
+    for seed in seeds:
         members = big & (np.abs(zmean - zmean[seed]) <= cfg.keep_depth_m) & (leak_r <= cfg.leak_max)
         members[seed] = True
         n_set = cnt[members].sum()
@@ -501,6 +514,37 @@ def _box_foreground(
             occ |= o
     n_occ = float(occ.sum())
     return pts[fg], s, n_occ / (n_occ + float(fg.sum()))
+
+
+def _hole_regions(
+    lab: np.ndarray, regions: np.ndarray, z: np.ndarray, has_z: np.ndarray, at_side: np.ndarray,
+    cfg: ObjectPointsConfig,
+) -> np.ndarray:
+    """Which regions are holes: seen through the object rather than part of it. (n_lab,) bool.
+
+    lab (gh, gw) region labels, regions the labels to test, z (gh, gw) m grid depth, has_z (gh, gw)
+    cells with a depth (edge and support cells included), at_side (n_lab,) regions with cells next
+    to a side of the box. A region is a hole when it touches no side (the object's own pixels reach
+    its tight box's sides) and, in the ``hole_ring_cells`` wide ring around it, at least
+    ``hole_min_nearer`` of the cells are nearer than its median depth by more than max(edge_abs_m,
+    edge_rel x depth), and more are nearer than farther (ring cells at its own depth, the edge
+    cells between background pieces, are neither).
+    """
+    hole = np.zeros(int(lab.max()) + 1, dtype=bool)
+    k = 2 * cfg.hole_ring_cells + 1
+    kernel = np.ones((k, k), np.uint8)
+    for r in regions:
+        if at_side[r]:
+            continue
+        m = lab == r
+        ring = cv2.dilate(m.astype(np.uint8), kernel).astype(bool) & ~m & has_z
+        if not np.any(ring):
+            continue
+        z_in = float(np.median(z[m]))
+        thr = max(cfg.edge_abs_m, cfg.edge_rel * z_in)
+        nearer, farther = np.mean(z[ring] < z_in - thr), np.mean(z[ring] > z_in + thr)
+        hole[r] = nearer >= cfg.hole_min_nearer and nearer > farther
+    return hole
 
 
 def _side_mean_leak(hits: np.ndarray, tot: np.ndarray) -> np.ndarray:
