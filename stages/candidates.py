@@ -153,7 +153,8 @@ def fit_to_row(fit: FitResult, obj: dict, generator: str, pts: ObjectPoints, mod
 @register_stage
 class CandidatesStage(ShardStage):
     name = "candidates"
-    version = 4  # 2: round footprints, boundary compensation, per-side leak; 3: thin-side bound probe; 4: holes
+    version = 5  # 2: round footprints, boundary compensation, per-side leak; 3: thin-side bound probe; 4: holes;
+    # 5: other annotations' boxes claim their cells
     after = ("geometry",)
     inputs = ("images", "geometry", "objects")
     outputs = (RawCandidateRow, ObjectPointsRow)
@@ -203,7 +204,8 @@ class CandidatesStage(ShardStage):
         others = [m for k, m in ctx.masks.items() if k != aid and m is not None]
         try:
             pts = extract_object_points(ctx.depth_m, ctx.K, ctx.boxes[aid], ctx.masks[aid], others, cfg.points, rng,
-                                        gravity=ctx.gravity, floor=ctx.floor)
+                                        gravity=ctx.gravity, floor=ctx.floor,
+                                        other_boxes=[b for k, b in ctx.boxes.items() if k != aid])
         except ValueError as e:
             raise RowError("too_few_points", f"{aid} ({ctx.image['file_path']}): {e}") from None
         key = safe_name(aid)

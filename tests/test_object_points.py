@@ -335,3 +335,20 @@ def test_box_path_does_not_take_the_wall_seen_between_a_tables_legs() -> None:
     off = extract_object_points(*args, ObjectPointsConfig(exclude_holes=False), np.random.default_rng(0), gravity=g,
                                 floor=(g, 1.2))
     assert _inside(off.points, [-0.6, 0.2, 3.0], [0.6, 1.2, 3.4], tol=0.05).mean() < 0.1
+
+
+def test_box_path_leaves_a_nearer_annotated_object_inside_the_box_to_its_own_box() -> None:
+    """A panel 2 m in front of a cabinet covers the middle of the cabinet's box without touching
+    its sides; the nearer panel used to win. It is annotated too, and its cells lie inside its own
+    box, which claims them: the cabinet's points are chosen."""
+    cab = ([-0.8, -0.6, 4.5], [0.8, 1.2, 5.0])
+    panel = ([-0.3, 0.0, 2.5], [0.3, 0.6, 2.6])
+    depth, (m_cab, m_panel) = _room(w=320, h=240, boxes=[cab, panel])
+    depth = (depth + np.random.default_rng(0).normal(0, 0.003, depth.shape)).astype(np.float32)
+    g = np.array([0.0, 1.0, 0.0])
+    args = (depth, _K(320, 240), _bbox(m_cab), None, None, ObjectPointsConfig())
+    obj = extract_object_points(*args, np.random.default_rng(0), gravity=g, floor=(g, 1.2),
+                                other_boxes=[_bbox(m_panel)])
+    assert _inside(obj.points, *cab, tol=0.05).mean() > 0.95
+    blind = extract_object_points(*args, np.random.default_rng(0), gravity=g, floor=(g, 1.2))
+    assert _inside(blind.points, *cab, tol=0.05).mean() < 0.1

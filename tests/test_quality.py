@@ -2,10 +2,9 @@
 
 Issue 3's bars: refined ransac_pca (after translate + rotate) reaches median 3D IoU >= 0.5 with masks
 and box-only, and box-only its share of IoU >= 0.5 is at least 15 points above tight_pca_baseline's;
-sparse depth is reported too. The masks and share bars hold. The box-only median bar does not hold on
-every set (measured on `--preset eval` scenes: 0.45 / 0.48 / 0.52 on seeds 7 / 11 / 5; seed 7 is this
-session's set), so it is marked xfail with those figures rather than loosened; the regression floors
-below are what CI holds the code to.
+sparse depth is reported too. Measured on `--preset eval` scenes (seeds 7 / 11 / 5; seed 7 is this
+session's set), box-only: 0.517 / 0.501 / 0.535, so the box-only bar holds with little margin on
+seed 11; the regression floors below are what CI holds the code to beside the bars.
 """
 
 from __future__ import annotations
@@ -28,8 +27,6 @@ def test_issue_bar_median_with_masks(evals):
     assert _row(evals["masks"], "ransac_pca")["median_iou"] >= 0.5
 
 
-@pytest.mark.xfail(reason="issue 3 bar not met on every set: refined box-only ransac_pca median 0.45 on this "
-                          "seed-7 set (0.48 / 0.52 on seeds 11 / 5)", strict=False)
 def test_issue_bar_median_box_only(evals):
     assert _row(evals["box_only"], "ransac_pca")["median_iou"] >= 0.5
 
@@ -45,7 +42,7 @@ def test_regression_floors(evals):
     """Below the issue's bars, above what the code reaches today minus noise: catches regressions."""
     masks, box, sparse = (_row(evals[k], "ransac_pca") for k in ("masks", "box_only", "sparse"))
     assert masks["n"] >= 60 and masks["median_iou"] >= 0.55 and masks["acc25"] >= 0.8, masks
-    assert box["median_iou"] >= 0.40 and box["acc25"] >= 0.6, box
+    assert box["acc25"] >= 0.65, box
     assert sparse["n"] > 0 and sparse["median_iou"] >= 0.48, sparse
     for ev in evals.values():
         assert _row(ev, "ransac_pca")["acc50"] > _row(ev, "tight_pca_baseline")["acc50"]

@@ -62,6 +62,14 @@ class ObjectPointsConfig(BaseModel):
         1.0, ge=0.0, description="box-only path: a candidate region set's score is multiplied by its bounding box's "
         "share of the 2D box to this power",
     )
+    claimed_power: float = Field(
+        4.0, ge=0.0, description="(ours) box-only path: a candidate set's score is multiplied by (1 - claimed)^this, "
+        "claimed the share of its cells inside other annotations' boxes (0 = ignore the other boxes)",
+    )
+    claimed_max_cover: float = Field(
+        0.5, ge=0.0, le=1.0,
+        description="(ours) box-only path: another box covering more than this share of ours makes no claim",
+    )
     exclude_holes: bool = Field(
         True, description="(ours) box-only path: a region touching no side of the box and behind the surfaces around "
         "it (background between a table's legs) may not be chosen as the object",

@@ -34,7 +34,9 @@ touches of its share of cells there that run on outside: an object may run on ac
 into something it touches without a depth step (a box standing on a table crosses the table's
 top side), background and occluders run on across every side they touch. (c) A region that
 touches no side and lies behind the surfaces around it is a hole, background seen through the
-object (between a table's legs, under its top): it may not seed a set.
+object (between a table's legs, under its top): it may not seed a set. (d) The image's other
+annotations have tight boxes too: a set whose cells lie inside them (an annotated occluder in
+front) is scored down by (1 - claimed share)^claimed_power.
 
 Both are then cleaned the same way: statistical outlier removal (mean kNN distance), HDBSCAN on a
 random subsample with the labels carried to every point by its nearest clustered neighbour,
@@ -398,6 +400,7 @@ def _box_foreground(
     gravity: np.ndarray | None,
     floor: tuple[np.ndarray, float] | None,
     other_crops: list[np.ndarray],
+    other_boxes: list[np.ndarray] | None = None,
 ) -> tuple[np.ndarray, int, float]:
     """Foreground of a box crop. Returns (points (M, 3) m on the grid, stride px, occlusion ratio).
 
@@ -473,6 +476,11 @@ def _box_foreground(
         if sl is not None:
             r_lo[k], r_hi[k], c_lo[k], c_hi[k] = sl[0].start, sl[0].stop - 1, sl[1].start, sl[1].stop - 1
     c_cnt = c_share * cnt
+    # Cells inside other annotations' boxes (not boxes that hold most of ours: a sofa whose box
+    # covers this cup's says nothing): a set lying there is more likely one of those objects, an
+    # occluder in front with its own tight box, than ours, whose pixels reach our box's sides.
+    in_others = _cells_in_other_boxes(bounds, s, gh, gw, other_boxes, cfg.claimed_max_cover)
+    o_cnt = np.bincount(lab_pt, weights=in_others[gi, gj].astype(np.float64), minlength=n_lab)
     # A region touching no side of the box and lying behind everything around it is background
     # seen through the object (between a table's legs, through a chair's back): it may not seed.
     seeds = np.flatnonzero(big)
@@ -492,10 +500,11 @@ def _box_foreground(
         leak = float(_side_mean_leak(hits[:, members].sum(1, keepdims=True), tot[:, members].sum(1, keepdims=True))[0])
         span_w = (c_hi[members].max() - c_lo[members].min() + 1) / gw
         span = span_w * (r_hi[members].max() - r_lo[members].min() + 1) / gh
+        claimed = float(o_cnt[members].sum() / n_set)
         sc = (
             n_set * (cfg.central_weight + c_cnt[members].sum() / n_set)
             * np.exp(-(zmean[seed] - z_near) / cfg.near_scale_m)
-            * (1.0 - leak) ** cfg.leak_power * span ** cfg.span_power
+            * (1.0 - leak) ** cfg.leak_power * span ** cfg.span_power * (1.0 - claimed) ** cfg.claimed_power
         )
         if sc > best_score:
             best_score, sel_lab = sc, members
@@ -514,6 +523,33 @@ def _box_foreground(
             occ |= o
     n_occ = float(occ.sum())
     return pts[fg], s, n_occ / (n_occ + float(fg.sum()))
+
+
+def _cells_in_other_boxes(
+    bounds: tuple[int, int, int, int], s: int, gh: int, gw: int, other_boxes: list[np.ndarray] | None,
+    max_cover: float,
+) -> np.ndarray:
+    """(gh, gw) bool: grid cells (pixel (x0 + j s, y0 + i s)) inside another annotation's box.
+
+    bounds (x0, y0, x1, y1) our crop; other_boxes XYXY px at the same resolution. A box covering
+    more than ``max_cover`` of our crop is ignored (it holds ours: a table under a cup, a sofa in
+    front of the whole view).
+    """
+    out = np.zeros((gh, gw), dtype=bool)
+    if not other_boxes:
+        return out
+    x0, y0, x1, y1 = bounds
+    xs = x0 + np.arange(gw) * s
+    ys = y0 + np.arange(gh) * s
+    area = max((x1 - x0) * (y1 - y0), 1)
+    for b in other_boxes:
+        bx0, by0, bx1, by1 = (float(v) for v in np.asarray(b, dtype=np.float64).reshape(4))
+        ix = max(0.0, min(bx1, x1) - max(bx0, x0))
+        iy = max(0.0, min(by1, y1) - max(by0, y0))
+        if ix * iy == 0.0 or ix * iy > max_cover * area:
+            continue
+        out |= ((ys >= by0) & (ys <= by1))[:, None] & ((xs >= bx0) & (xs <= bx1))[None, :]
+    return out
 
 
 def _hole_regions(
@@ -645,6 +681,7 @@ def extract_object_points(
     rng: np.random.Generator,
     gravity: np.ndarray | None = None,
     floor: tuple[np.ndarray, float] | None = None,
+    other_boxes: list[np.ndarray] | None = None,
 ) -> ObjectPoints:
     """Cleaned 3D points, anchors and occlusion ratio of one annotated object.
 
@@ -654,7 +691,9 @@ def extract_object_points(
     empty: depth alone); gravity (3,) unit down vector in the camera frame and floor
     (normal_down (3,), offset m) with normal_down . x = offset, both optional, used by the box-only
     path to find the support plane (without them: a RANSAC plane fit within the box around the
-    camera's down). rng seeds every random choice.
+    camera's down). other_boxes: XYXY px boxes of the image's other annotations, which the
+    box-only path reads as claims on the pixels they cover (None: no claims). rng seeds every
+    random choice.
     Raises ValueError("too few points: ...") with fewer than cfg.min_points cleaned points.
     """
     depth = np.asarray(depth_m)
@@ -704,7 +743,8 @@ def extract_object_points(
         scale = n_region / max(pts.shape[0], 1)
     else:
         source = "box"
-        pts, stride, occ_ratio = _box_foreground(depth, (x0, y0, x1, y1), Kc, cfg, rng, gravity, floor, others)
+        pts, stride, occ_ratio = _box_foreground(depth, (x0, y0, x1, y1), Kc, cfg, rng, gravity, floor, others,
+                                                   other_boxes)
         boundary_px = stride
         n_grid = pts.shape[0]
         if n_grid > cfg.max_points:
