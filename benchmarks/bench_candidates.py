@@ -73,7 +73,8 @@ def main() -> None:
                 t0 = time.perf_counter()
                 try:
                     pts = extract_object_points(ctx.depth_m, ctx.K, ctx.boxes[aid], ctx.masks[aid], others,
-                                                c_cfg.points, rng_for(0, aid), gravity=ctx.gravity, floor=ctx.floor)
+                                                c_cfg.points, rng_for(0, aid), gravity=ctx.gravity, floor=ctx.floor,
+                                                other_boxes=[b for k, b in ctx.boxes.items() if k != aid])
                 except ValueError:
                     continue
                 t1 = time.perf_counter()
