@@ -44,6 +44,7 @@ from datagen.geometry.gravity import (
 from datagen.geometry.iou import (
     box_volume,
     giou_2d,
+    intersection_area_2d,
     intersection_volume_3d,
     iou_2d,
     iou_2d_matrix,
@@ -68,6 +69,7 @@ __all__ = [
     "fit_ground_plane_ransac",
     "from_10d",
     "giou_2d",
+    "intersection_area_2d",
     "gravity_aligned_frame",
     "gravity_from_roll_pitch",
     "image_rect_xyxy",

@@ -21,6 +21,7 @@ from datagen.geometry.boxes import box_corners, local_extents
 __all__ = [
     "box_volume",
     "giou_2d",
+    "intersection_area_2d",
     "intersection_volume_3d",
     "iou_2d",
     "iou_2d_matrix",
@@ -44,13 +45,20 @@ def _area_2d(b: np.ndarray) -> np.ndarray:
     return np.clip(b[..., 2] - b[..., 0], 0, None) * np.clip(b[..., 3] - b[..., 1], 0, None)
 
 
-def iou_2d(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """IoU of XYXY boxes. a (..., 4), b (..., 4) px, broadcasting -> (...). 0 where the union is 0."""
+def intersection_area_2d(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Area of the overlap of XYXY boxes. a (..., 4), b (..., 4) px, broadcasting -> (...) px^2."""
     a = np.asarray(a, dtype=np.float64)
     b = np.asarray(b, dtype=np.float64)
     lo = np.maximum(a[..., :2], b[..., :2])
     hi = np.minimum(a[..., 2:], b[..., 2:])
-    inter = np.prod(np.clip(hi - lo, 0, None), axis=-1)
+    return np.prod(np.clip(hi - lo, 0, None), axis=-1)
+
+
+def iou_2d(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """IoU of XYXY boxes. a (..., 4), b (..., 4) px, broadcasting -> (...). 0 where the union is 0."""
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    inter = intersection_area_2d(a, b)
     union = _area_2d(a) + _area_2d(b) - inter
     with np.errstate(divide="ignore", invalid="ignore"):
         return np.where(union > 0, inter / union, 0.0)
@@ -63,9 +71,7 @@ def giou_2d(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """
     a = np.asarray(a, dtype=np.float64)
     b = np.asarray(b, dtype=np.float64)
-    lo = np.maximum(a[..., :2], b[..., :2])
-    hi = np.minimum(a[..., 2:], b[..., 2:])
-    inter = np.prod(np.clip(hi - lo, 0, None), axis=-1)
+    inter = intersection_area_2d(a, b)
     union = _area_2d(a) + _area_2d(b) - inter
     hull = np.prod(
         np.clip(np.maximum(a[..., 2:], b[..., 2:]) - np.minimum(a[..., :2], b[..., :2]), 0, None), axis=-1

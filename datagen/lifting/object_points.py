@@ -72,6 +72,7 @@ from sklearn.cluster import HDBSCAN
 
 from datagen.geometry.camera import backproject_depth
 from datagen.geometry.gravity import fit_ground_plane_ransac
+from datagen.geometry.iou import intersection_area_2d
 from datagen.lifting.config import ObjectPointsConfig
 
 __all__ = [
@@ -535,21 +536,17 @@ def _cells_in_other_boxes(
     more than ``max_cover`` of our crop is ignored (it holds ours: a table under a cup, a sofa in
     front of the whole view).
     """
-    out = np.zeros((gh, gw), dtype=bool)
     if not other_boxes:
-        return out
+        return np.zeros((gh, gw), dtype=bool)
     x0, y0, x1, y1 = bounds
+    B = np.asarray(other_boxes, dtype=np.float64).reshape(-1, 4)
+    inter = intersection_area_2d(B, np.array([x0, y0, x1, y1], dtype=np.float64))
+    B = B[(inter > 0) & (inter <= max_cover * max((x1 - x0) * (y1 - y0), 1))]
     xs = x0 + np.arange(gw) * s
     ys = y0 + np.arange(gh) * s
-    area = max((x1 - x0) * (y1 - y0), 1)
-    for b in other_boxes:
-        bx0, by0, bx1, by1 = (float(v) for v in np.asarray(b, dtype=np.float64).reshape(4))
-        ix = max(0.0, min(bx1, x1) - max(bx0, x0))
-        iy = max(0.0, min(by1, y1) - max(by0, y0))
-        if ix * iy == 0.0 or ix * iy > max_cover * area:
-            continue
-        out |= ((ys >= by0) & (ys <= by1))[:, None] & ((xs >= bx0) & (xs <= bx1))[None, :]
-    return out
+    rows = (ys[None] >= B[:, 1:2]) & (ys[None] <= B[:, 3:4])  # (n, gh)
+    cols = (xs[None] >= B[:, 0:1]) & (xs[None] <= B[:, 2:3])  # (n, gw)
+    return np.any(rows[:, :, None] & cols[:, None, :], axis=0)
 
 
 def _hole_regions(
