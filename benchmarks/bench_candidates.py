@@ -1,11 +1,13 @@
 """Per-object time of the CPU lifting path on synthetic scenes, beside the baseline.
 
-    .venv/bin/python benchmarks/bench_candidates.py [--scenes 12] [--seed 3] [--box-only]
+    .venv/bin/python benchmarks/bench_candidates.py [--scenes 12] [--seed 3] [--box-only] [--repeat 3]
 
 Synthesizes `--preset eval` scenes, ingests them and runs the geometry stage, then times each step
 of the CPU path for every object in one process with one BLAS thread (so "per core"):
 points (extraction + cleaning + anchors) → ransac_pca fit → translate → rotate → rules, and the
-tight_pca_baseline fit for reference. Prints median and p90 ms per object per step, the whole
+tight_pca_baseline fit for reference. Each step runs ``--repeat`` times per object and the fastest
+run counts, as timeit does: on a shared host single runs of the same code varied by 1.5x between
+invocations. Prints median and p90 ms per object per step, the whole
 path's median, objects/s per core, and the ratio of the whole path to the baseline.
 """
 
@@ -37,11 +39,24 @@ from stages.refine import outline_shape  # noqa: E402
 from stages.rules import evaluate_rules  # noqa: E402
 
 
+def _timed(repeat: int, run):
+    """(run()'s result, the fastest of ``repeat`` calls in s). Each call does the same work: the
+    steps draw from rngs that ``run`` seeds afresh."""
+    best, out = float("inf"), None
+    for _ in range(max(1, repeat)):
+        t0 = time.perf_counter()
+        out = run()
+        best = min(best, time.perf_counter() - t0)
+    return out, best
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--scenes", type=int, default=12)
     ap.add_argument("--seed", type=int, default=3)
     ap.add_argument("--box-only", action="store_true", help="withhold masks")
+    ap.add_argument("--repeat", type=int, default=3,
+                    help="runs of each step per object; the fastest counts (filters out a shared host's noise)")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
@@ -70,25 +85,25 @@ def main() -> None:
             for o in objs:
                 aid = o["annotation_id"]
                 others = [m for k, m in ctx.masks.items() if k != aid and m is not None]
-                t0 = time.perf_counter()
+                # Each closure runs at once, inside this iteration, so the loop variables are current.
                 try:
-                    pts = extract_object_points(ctx.depth_m, ctx.K, ctx.boxes[aid], ctx.masks[aid], others,
-                                                c_cfg.points, rng_for(0, aid), gravity=ctx.gravity, floor=ctx.floor,
-                                                other_boxes=[b for k, b in ctx.boxes.items() if k != aid])
+                    pts, t_points = _timed(args.repeat, lambda: extract_object_points(
+                        ctx.depth_m, ctx.K, ctx.boxes[aid], ctx.masks[aid], others,  # noqa: B023
+                        c_cfg.points, rng_for(0, aid), gravity=ctx.gravity, floor=ctx.floor,  # noqa: B023
+                        other_boxes=[b for k, b in ctx.boxes.items() if k != aid]))  # noqa: B023
                 except ValueError:
                     continue
-                t1 = time.perf_counter()
-                fit = fit_ransac_pca(pts, ctx.gravity, c_cfg.ransac_pca, rng_for(0, aid + "|r"), floor=ctx.floor)
-                t2 = time.perf_counter()
+                fit, t_fit = _timed(args.repeat, lambda: fit_ransac_pca(
+                    pts, ctx.gravity, c_cfg.ransac_pca, rng_for(0, aid + "|r"), floor=ctx.floor))  # noqa: B023
                 shape = outline_shape({"diagnostics": fit.diagnostics})  # as stages.refine does
-                tr = optimize_translation(fit.center, fit.dimensions, fit.R, pts.anchors, pts.points, ctx.boxes[aid],
-                                          ctx.K, size, t_cfg, shape)
-                t3 = time.perf_counter()
-                ro = optimize_rotation(tr.center, fit.dimensions, fit.R, pts.anchors, pts.points, ctx.boxes[aid],
-                                       ctx.K, ctx.gravity, r_cfg, t_cfg, size, shape)
-                t4 = time.perf_counter()
-                fit_tight_pca_baseline(ctx.depth_m, ctx.K, ctx.boxes[aid], c_cfg.tight_pca_baseline, ctx.gravity)
-                t5 = time.perf_counter()
+                tr, t_tr = _timed(args.repeat, lambda: optimize_translation(
+                    fit.center, fit.dimensions, fit.R, pts.anchors, pts.points, ctx.boxes[aid],  # noqa: B023
+                    ctx.K, size, t_cfg, shape))  # noqa: B023
+                ro, t_ro = _timed(args.repeat, lambda: optimize_rotation(
+                    tr.center, fit.dimensions, fit.R, pts.anchors, pts.points, ctx.boxes[aid],  # noqa: B023
+                    ctx.K, ctx.gravity, r_cfg, t_cfg, size, shape))  # noqa: B023
+                _, t_base = _timed(args.repeat, lambda: fit_tight_pca_baseline(
+                    ctx.depth_m, ctx.K, ctx.boxes[aid], c_cfg.tight_pca_baseline, ctx.gravity))  # noqa: B023
                 d, R = canonicalize(ro.dimensions, ro.R)
                 rule_rows.append({
                     "candidate_id": aid, "annotation_id": aid, "image_id": image_id, "generator": "ransac_pca",
@@ -98,7 +113,7 @@ def main() -> None:
                     "K_px": ctx.K.tolist(), "working_width": size[0], "working_height": size[1],
                 })
                 for k, dt in zip(("points", "fit", "translate", "rotate", "baseline"),
-                                 (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4), strict=True):
+                                 (t_points, t_fit, t_tr, t_ro, t_base), strict=True):
                     times[k].append(dt * 1000)
         t0 = time.perf_counter()
         evaluate_rules(pa.Table.from_pylist(rule_rows), rules_cfg)

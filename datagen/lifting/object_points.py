@@ -68,11 +68,11 @@ from scipy.ndimage import find_objects
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
-from sklearn.cluster import HDBSCAN
 
 from datagen.geometry.camera import backproject_depth
 from datagen.geometry.gravity import fit_ground_plane_ransac
 from datagen.geometry.iou import intersection_area_2d
+from datagen.lifting.clustering import hdbscan_labels
 from datagen.lifting.config import ObjectPointsConfig
 
 __all__ = [
@@ -229,19 +229,18 @@ def clean_points(
     sub = idx if m <= cfg.cluster_max_points else rng.choice(idx, cfg.cluster_max_points, replace=False)
     S = P[sub]
     min_cluster = max(5, int(round(cfg.hdbscan_min_cluster_share * S.shape[0])))
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # sklearn's FutureWarning about ``copy``
-        labels = HDBSCAN(
-            min_cluster_size=min_cluster, min_samples=min(cfg.hdbscan_min_samples, S.shape[0] - 1), copy=True,
-            allow_single_cluster=True,  # one object is usually one cluster; without this HDBSCAN splits it
-        ).fit_predict(S)
+    min_samples = min(cfg.hdbscan_min_samples, S.shape[0] - 1)
+    tree_s = cKDTree(S)
+    knn_s = tree_s.query(S, k=max(min_samples, 2))[0]  # one query: HDBSCAN's core distances and the spacing
+    # allow_single_cluster: one object is usually one cluster; without it HDBSCAN splits it.
+    labels = hdbscan_labels(S, min_cluster, min_samples, allow_single_cluster=True,
+                            core_distances=knn_s[:, min_samples - 1])
     # HDBSCAN marks the sparse (far, grazing) part of an object as noise, so it does not decide
     # membership alone: sample points are linked when closer than the gap (single linkage), and
     # the linked group holding most clustered points is the object. A sample that is large
     # relative to the object's extent is sparse (a bed top: ~9 cm apart), so the gap scales with
     # the sample's median spacing.
-    tree_s = cKDTree(S)
-    spacing = float(np.median(tree_s.query(S, k=2)[0][:, 1]))
+    spacing = float(np.median(knn_s[:, 1]))
     gap_m = max(cfg.merge_gap_m, cfg.merge_gap_spacing * spacing)
     pairs = tree_s.query_pairs(gap_m, output_type="ndarray")
     ns = S.shape[0]
