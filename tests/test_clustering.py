@@ -36,6 +36,33 @@ def _depth_grid(seed: int) -> np.ndarray:
     return pts if seed % 2 == 0 else pts + rng.normal(0, 0.002, pts.shape)
 
 
+def _object_and_wall(seed: int) -> np.ndarray:
+    """Like a box-only object cloud: two faces of a box on a pixel grid, noisy depth, some of the
+    wall behind and a few duplicated pixels (zero distances, lambda = inf)."""
+    rng = np.random.default_rng(seed)
+    z = rng.uniform(1.5, 5.0)
+    u, v = np.meshgrid(np.linspace(-0.3, 0.3, 16), np.linspace(-0.3, 0.3, 16))
+    front = np.column_stack([u.ravel(), v.ravel(), np.full(u.size, z)])
+    side = np.column_stack([np.full(u.size // 2, 0.3), v.ravel()[::2], z + (u.ravel()[::2] + 0.3)])
+    wall = np.column_stack([rng.uniform(-0.6, 0.6, 80), rng.uniform(-0.6, 0.6, 80), np.full(80, z + 1.2)])
+    pts = np.concatenate([front, side, wall])
+    pts[:, 2] += rng.normal(0, 0.004 * z, len(pts))
+    return np.concatenate([pts, pts[:5]])
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_labels_match_sklearn_on_object_clouds(seed: int) -> None:
+    P = _object_and_wall(seed)
+    mcs = max(5, round(0.05 * len(P)))
+    ours = hdbscan_labels(P, mcs, 8)
+    assert np.array_equal(ours, _reference(P, mcs, 8))
+
+
+def test_min_cluster_size_below_two_is_refused() -> None:
+    with pytest.raises(ValueError, match="min_cluster_size must be >= 2"):
+        hdbscan_labels(_blobs(0), 1, 8)
+
+
 @pytest.mark.parametrize("seed", range(12))
 def test_labels_match_sklearn_on_blobs(seed: int) -> None:
     P = _blobs(seed)

@@ -11,6 +11,7 @@ Every function accepts a single box or a batch: leading dimensions ``...`` broad
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -59,6 +60,15 @@ def box_corners(center: np.ndarray, dimensions: np.ndarray, R: np.ndarray) -> np
     return np.einsum("...ij,...kj->...ki", np.asarray(R, dtype=np.float64), local) + center[..., None, :]
 
 
+@functools.lru_cache(maxsize=8)
+def _unit_rims(n: int) -> np.ndarray:
+    """(2n, 3) points on the unit cylinder's rims (radius 1, y = -1 and +1), read-only."""
+    a = np.linspace(0.0, 2.0 * np.pi, n, endpoint=False)
+    unit = np.concatenate([np.column_stack([np.cos(a), np.full(n, s), np.sin(a)]) for s in (-1.0, 1.0)])
+    unit.flags.writeable = False
+    return unit
+
+
 def cylinder_rim_points(center: np.ndarray, dimensions: np.ndarray, R: np.ndarray, n: int = 16) -> np.ndarray:
     """Points on the top and bottom rims of the upright (elliptic) cylinder inscribed in boxes.
 
@@ -70,9 +80,7 @@ def cylinder_rim_points(center: np.ndarray, dimensions: np.ndarray, R: np.ndarra
     """
     center = np.asarray(center, dtype=np.float64)
     ext = local_extents(dimensions)  # (..., 3) = (L, H, W) along local x, y, z
-    a = np.linspace(0.0, 2.0 * np.pi, n, endpoint=False)
-    unit = np.concatenate([np.column_stack([np.cos(a), np.full(n, s), np.sin(a)]) for s in (-1.0, 1.0)])
-    local = 0.5 * unit * ext[..., None, :]  # (..., 2n, 3)
+    local = 0.5 * _unit_rims(n) * ext[..., None, :]  # (..., 2n, 3)
     return np.einsum("...ij,...kj->...ki", np.asarray(R, dtype=np.float64), local) + center[..., None, :]
 
 

@@ -102,6 +102,8 @@ def backproject_depth(
 def image_rect_xyxy(image_size: np.ndarray | tuple[float, float]) -> np.ndarray:
     """The clipping rectangle of an image: (w, h) (..., 2) -> (0, 0, w - 1, h - 1) (..., 4) px."""
     s = np.asarray(image_size, dtype=np.float64)
+    if s.ndim == 1:  # one image: the common case, without the stacking
+        return np.array([0.0, 0.0, s[0] - 1.0, s[1] - 1.0])
     z = np.zeros_like(s[..., 0])
     return np.stack([z, z, s[..., 0] - 1.0, s[..., 1] - 1.0], -1)
 
@@ -113,7 +115,11 @@ def clip_boxes_xyxy(boxes_xyxy: np.ndarray, image_size: np.ndarray | tuple[float
     """
     b = np.asarray(boxes_xyxy, dtype=np.float64)
     rect = image_rect_xyxy(image_size)
-    out = np.concatenate([np.maximum(b[..., :2], rect[..., :2]), np.minimum(b[..., 2:], rect[..., 2:])], -1)
+    # x0, y0 rise to the rect's and x1, y1 fall to it: one maximum and one minimum over all four
+    # coordinates, with the other two bounds at -inf / +inf.
+    inf = np.full(rect.shape[:-1] + (2,), np.inf)
+    out = np.minimum(np.maximum(b, np.concatenate([rect[..., :2], -inf], -1)),
+                     np.concatenate([inf, rect[..., 2:]], -1))
     empty = ~((out[..., 2] >= out[..., 0]) & (out[..., 3] >= out[..., 1]))
     return np.where(empty[..., None], np.nan, out)
 

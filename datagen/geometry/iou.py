@@ -42,16 +42,17 @@ _CHUNK = 4096
 
 
 def _area_2d(b: np.ndarray) -> np.ndarray:
-    return np.clip(b[..., 2] - b[..., 0], 0, None) * np.clip(b[..., 3] - b[..., 1], 0, None)
+    # np.maximum, not np.clip: the same values at a fraction of the call overhead (the optimisers
+    # call these on a few boxes at a time, thousands of times per object).
+    return np.maximum(b[..., 2] - b[..., 0], 0.0) * np.maximum(b[..., 3] - b[..., 1], 0.0)
 
 
 def intersection_area_2d(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Area of the overlap of XYXY boxes. a (..., 4), b (..., 4) px, broadcasting -> (...) px^2."""
     a = np.asarray(a, dtype=np.float64)
     b = np.asarray(b, dtype=np.float64)
-    lo = np.maximum(a[..., :2], b[..., :2])
-    hi = np.minimum(a[..., 2:], b[..., 2:])
-    return np.prod(np.clip(hi - lo, 0, None), axis=-1)
+    wh = np.maximum(np.minimum(a[..., 2:], b[..., 2:]) - np.maximum(a[..., :2], b[..., :2]), 0.0)
+    return wh[..., 0] * wh[..., 1]
 
 
 def iou_2d(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -73,9 +74,8 @@ def giou_2d(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     b = np.asarray(b, dtype=np.float64)
     inter = intersection_area_2d(a, b)
     union = _area_2d(a) + _area_2d(b) - inter
-    hull = np.prod(
-        np.clip(np.maximum(a[..., 2:], b[..., 2:]) - np.minimum(a[..., :2], b[..., :2]), 0, None), axis=-1
-    )
+    hull_wh = np.maximum(np.maximum(a[..., 2:], b[..., 2:]) - np.minimum(a[..., :2], b[..., :2]), 0.0)
+    hull = hull_wh[..., 0] * hull_wh[..., 1]
     with np.errstate(divide="ignore", invalid="ignore"):
         iou = np.where(union > 0, inter / union, 0.0)
         return np.where(hull > 0, iou - (hull - union) / hull, 0.0)

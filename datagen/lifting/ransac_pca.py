@@ -117,17 +117,22 @@ def rectangle_fit_scores(xz: np.ndarray, theta: np.ndarray, eps: float, q: float
     u, v = _rotate_uv(xz, theta)
     ulo, uhi = _quantile_rows(u, q)
     vlo, vhi = _quantile_rows(v, q)
-    e = np.minimum(
-        np.minimum(np.abs(u - ulo[:, None]), np.abs(uhi[:, None] - u)),
-        np.minimum(np.abs(v - vlo[:, None]), np.abs(vhi[:, None] - v)),
-    )
-    return _soft_inlier_score(e, eps)
+    # In place on (M, N) buffers: with ~100 hypotheses x 1024 points, fresh temporaries (and their
+    # page faults) cost as much as the arithmetic.
+    e = np.abs(u - ulo[:, None])
+    np.minimum(e, np.abs(np.subtract(uhi[:, None], u, out=u), out=u), out=e)
+    np.minimum(e, np.abs(np.subtract(v, vlo[:, None], out=u), out=u), out=e)
+    np.minimum(e, np.abs(np.subtract(vhi[:, None], v, out=v), out=v), out=e)
+    return _soft_inlier_score(e, eps, overwrite=True)
 
 
-def _soft_inlier_score(e: np.ndarray, eps: float) -> np.ndarray:
+def _soft_inlier_score(e: np.ndarray, eps: float, overwrite: bool = False) -> np.ndarray:
     """Sum over the last axis of max(0, 1 - e / eps): distances e m to a model (rectangle edges or
-    circle) scored so that both models are compared on the same scale."""
-    return np.clip(1.0 - e / eps, 0.0, None).sum(axis=-1)
+    circle) scored so that both models are compared on the same scale. overwrite: e may be used
+    as the work buffer."""
+    w = np.divide(e, eps, out=e if overwrite else None)
+    np.subtract(1.0, w, out=w)
+    return np.maximum(w, 0.0, out=w).sum(axis=-1)
 
 
 def fit_footprint_circle(

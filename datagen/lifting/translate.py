@@ -173,25 +173,26 @@ def _cloud_extremes(pq: np.ndarray, q: float) -> np.ndarray:
 
 
 def _faces_to_cloud(
-    ext: np.ndarray, cl: list[np.ndarray] | np.ndarray, h: np.ndarray, tau2: float, cfg: TranslateConfig
+    ext: np.ndarray, cl: np.ndarray, h: np.ndarray, tau2: float, cfg: TranslateConfig
 ) -> np.ndarray:
     """L_tight of the faces-to-cloud reading: the mean over the visible faces of
     phi(max(|gap| - b_t, 0)); 1 where no face is visible (the camera inside the box).
 
-    ext (2, 3, 1 | G) from :func:`_cloud_extremes`; cl: per axis k the centres' box coordinate,
-    arrays that broadcast together (the rows of a (3, G) array, or the separable grid's
-    (n, 1, 1), (1, n, 1), (1, 1, n)); h (3,) half extents. The camera, at -cl, sees the + face of
-    axis k when cl_k < -h_k and the - face when cl_k > h_k; that face lies h_k from the centre and
-    the cloud's extreme towards it at hi_k - cl_k (or cl_k - lo_k). Returns the broadcast shape.
+    ext (2, 3, 1 | G) from :func:`_cloud_extremes`; cl (3, ...) the centres' box coordinates
+    along each axis (G centres, or a grid's (n, n, n)); h (3,) half extents. The camera, at -cl,
+    sees the + face of axis k when cl_k < -h_k and the - face when cl_k > h_k; that face lies h_k
+    from the centre and the cloud's extreme towards it at hi_k - cl_k (or cl_k - lo_k). All three
+    axes at once: the optimisers call this thousands of times per object on a few centres, where
+    numpy's per-call cost, not the arithmetic, is the time. Returns cl's shape without the axis.
     """
-    f, n = 0.0, 0.0
-    for k in range(3):
-        lo, hi, c, hk = ext[0, k], ext[1, k], cl[k], float(h[k])
-        plus, minus = c < -hk, c > hk
-        gap = np.where(plus, hk - (hi - c), np.where(minus, hk - (c - lo), 0.0))
-        t = np.maximum(np.abs(gap) - cfg.tightness_buffer_m, 0.0)
-        vis = (plus | minus).astype(np.float64)
-        f, n = f + vis * (t * t / (t * t + tau2)), n + vis
+    batch = cl.ndim - 1
+    lo, hi = (e.reshape(e.shape[:1] + (1,) * (batch - e.ndim + 1) + e.shape[1:]) for e in (ext[0], ext[1]))
+    hk = np.asarray(h, dtype=np.float64).reshape((3,) + (1,) * batch)
+    plus, minus = cl < -hk, cl > hk
+    gap = np.where(plus, hk - (hi - cl), np.where(minus, hk - (cl - lo), 0.0))
+    t = np.maximum(np.abs(gap) - cfg.tightness_buffer_m, 0.0)
+    vis = (plus | minus).astype(np.float64)
+    f, n = (vis * (t * t / (t * t + tau2))).sum(axis=0), vis.sum(axis=0)
     return np.where(n > 0, f / np.maximum(n, 1.0), 1.0)
 
 
@@ -264,7 +265,7 @@ def _terms_3d_grid(
     else:
         l_in = np.zeros(batch)
     if pq.shape[-1] and cfg.tightness == "faces_to_cloud":
-        l_tight = _faces_to_cloud(ext, [c[..., 0] for c in cl], h, tau2, cfg)
+        l_tight = _faces_to_cloud(ext, np.stack(np.broadcast_arrays(*(c[..., 0] for c in cl))), h, tau2, cfg)
     elif pq.shape[-1]:
         over2, perp2 = [], []
         for k in range(3):
