@@ -91,6 +91,12 @@ def condense_tree(
     child_size: list[int] = []
 
     def fall_out(sub_root: int, cluster: int, lambda_value: float) -> None:
+        if sub_root < n:  # one point, the most common case
+            parent.append(cluster)
+            child.append(sub_root)
+            lam.append(lambda_value)
+            child_size.append(1)
+            return
         queue, j = [sub_root], 0
         while j < len(queue):
             node = queue[j]

@@ -59,7 +59,6 @@ estimates the share of the object's (amodal, within-box) region that is hidden b
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass
 
 import cv2
@@ -166,14 +165,22 @@ def window_median_depth(
     o = np.arange(-radius, radius + 1, max(1, step))
     dy, dx = np.meshgrid(o, o, indexing="ij")
     vals = Dp[(rows + radius)[:, None] + dy.ravel()[None], (cols + radius)[:, None] + dx.ravel()[None]]
-    vals.sort(axis=1)  # NaN last
+    return row_nanmedian(vals)
+
+
+def row_nanmedian(vals: np.ndarray) -> np.ndarray:
+    """Median of the finite values of each row, as ``np.nanmedian(vals, axis=1)`` gives it.
+
+    vals (n, k) float, sorted in place (NaN last). Returns (n,) float64, NaN for rows without a
+    finite value. nanmedian handles short rows through masked arrays, ~1 ms per call here.
+    """
+    vals.sort(axis=1)
     n = np.isfinite(vals).sum(axis=1)
-    idx = np.arange(rows.size)
+    idx = np.arange(vals.shape[0])
     m = np.maximum(n, 1)
     lo, hi = vals[idx, (m - 1) // 2], vals[idx, m // 2]
     med = 0.5 * (lo.astype(np.float64) + hi)
     return np.where(n > 0, med, np.nan)
-
 
 
 def _denoised(z: np.ndarray, med: np.ndarray, cfg: ObjectPointsConfig) -> np.ndarray:
@@ -385,9 +392,7 @@ def _outside_depths(
             continue
         v = depth[idx].reshape(len(cols) if side < 2 else len(rows), -1).astype(np.float64)
         v = np.where(np.isfinite(v) & (v > 0), v, np.nan)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN strips
-            out.append((np.nanmedian(v, axis=1), *px))
+        out.append((row_nanmedian(v), *px))
     return out
 
 
