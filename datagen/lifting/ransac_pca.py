@@ -95,7 +95,11 @@ def _rotate_uv(xz: np.ndarray, theta: np.ndarray) -> tuple[np.ndarray, np.ndarra
     """Horizontal coords (N, 2) = (x, z) -> (u, v) (M, N) in frames turned by theta (M,) rad."""
     c, s = np.cos(theta)[:, None], np.sin(theta)[:, None]
     x, z = xz[None, :, 0], xz[None, :, 1]
-    return x * c + z * s, -x * s + z * c
+    u = x * c
+    u += z * s
+    v = z * c
+    v -= x * s  # = -x s + z c exactly
+    return u, v
 
 
 def _quantile_rows(a: np.ndarray, q: float) -> tuple[np.ndarray, np.ndarray]:
@@ -162,7 +166,8 @@ def fit_footprint_circle(
     cen, r = cen[keep][:n_hypotheses], r[keep][:n_hypotheses]
     if r.size == 0:
         return None
-    res = np.abs(np.linalg.norm(xz[None] - cen[:, None], axis=2) - r[:, None])  # (M, N)
+    dx, dz = xz[None, :, 0] - cen[:, 0, None], xz[None, :, 1] - cen[:, 1, None]  # (M, N) each
+    res = np.abs(np.sqrt(dx * dx + dz * dz) - r[:, None])
     scores = _soft_inlier_score(res, eps)
     k = int(np.argmax(scores))
     c0, r0 = cen[k].copy(), float(r[k])
