@@ -153,8 +153,8 @@ def fit_to_row(fit: FitResult, obj: dict, generator: str, pts: ObjectPoints, mod
 @register_stage
 class CandidatesStage(ShardStage):
     name = "candidates"
-    version = 5  # 2: round footprints, boundary compensation, per-side leak; 3: thin-side bound probe; 4: holes;
-    # 5: other annotations' boxes claim their cells
+    version = 6  # 2: round footprints, boundary compensation, per-side leak; 3: thin-side bound probe; 4: holes;
+    # 5: other annotations' boxes claim their cells; 6: box-only second segmentation when the choice leaks
     after = ("geometry",)
     inputs = ("images", "geometry", "objects")
     outputs = (RawCandidateRow, ObjectPointsRow)

@@ -352,3 +352,32 @@ def test_box_path_leaves_a_nearer_annotated_object_inside_the_box_to_its_own_box
     assert _inside(obj.points, *cab, tol=0.05).mean() > 0.95
     blind = extract_object_points(*args, np.random.default_rng(0), gravity=g, floor=(g, 1.2))
     assert _inside(blind.points, *cab, tol=0.05).mean() < 0.1
+
+
+def test_box_path_segments_again_when_the_chosen_regions_leak() -> None:
+    """A far chair (seat, thin back post, legs) 0.3 m in front of a wall at 7 m: at that depth the
+    step threshold (~0.37 m) does not cut the post's top or the rear legs from the wall, so object
+    and wall are one region, mostly wall, which runs on outside the box on most sides. Segmenting
+    again with half the thresholds separates them and the choice lands on the chair; without the
+    second pass most points are wall."""
+    w, h, f = 320, 240, 600.0
+    K = np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1.0]])
+    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    d = np.stack([(u - K[0, 2]) / f, (v - K[1, 2]) / f, np.ones_like(u)], -1)
+    parts = [([-0.3, 0.72, 6.2], [0.3, 0.77, 6.7]), ([-0.06, -0.2, 6.64], [0.06, 0.72, 6.7])]
+    parts += [([x, 0.77, z], [x + 0.04, 1.2, z + 0.04]) for x in (-0.3, 0.26) for z in (6.2, 6.66)]
+    with np.errstate(divide="ignore"):
+        t_floor = np.where(d[..., 1] > 0, 1.2 / d[..., 1], np.inf)
+    T = np.stack([np.full((h, w), 7.0), t_floor] + [_box_t(d, np.asarray(lo), np.asarray(hi)) for lo, hi in parts])
+    depth = (T.min(axis=0) + np.random.default_rng(0).normal(0, 0.01, (h, w))).astype(np.float32)
+    box = _bbox(np.argmin(T, axis=0) >= 2)
+    g = np.array([0.0, 1.0, 0.0])
+    chair = ([-0.3, -0.2, 6.2], [0.3, 1.2, 6.7])
+
+    def chair_share(cfg: ObjectPointsConfig) -> float:
+        obj = extract_object_points(depth, K, box, None, None, cfg, np.random.default_rng(0), gravity=g,
+                                    floor=(g, 1.2))
+        return float(_inside(obj.points, *chair, tol=0.08).mean())
+
+    assert chair_share(ObjectPointsConfig()) > 0.9
+    assert chair_share(ObjectPointsConfig(resegment_edge_scale=1.0)) < 0.3

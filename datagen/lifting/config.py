@@ -80,6 +80,11 @@ class ObjectPointsConfig(BaseModel):
     hole_min_nearer: float = Field(
         0.3, ge=0.0, le=1.0, description="(ours) box-only path: a hole has at least this share of its ring nearer"
     )
+    resegment_edge_scale: float = Field(
+        0.5, gt=0.0, le=1.0, description="(ours) box-only path: when the chosen regions leak more than leak_max, "
+        "segment again with the depth-step thresholds times this and take that choice when it leaks less than "
+        "leak_max and lies more than keep_depth_m in front (1 = off)",
+    )
     leak_band_cells: int = Field(2, ge=1, description="box-only path: grid cells next to each side tested for leaks")
     leak_gap_px: int = Field(1, ge=0, description="box-only path: the outside depth is read this many px beyond a side")
     support_band_m: float = Field(

@@ -36,7 +36,10 @@ top side), background and occluders run on across every side they touch. (c) A r
 touches no side and lies behind the surfaces around it is a hole, background seen through the
 object (between a table's legs, under its top): it may not seed a set. (d) The image's other
 annotations have tight boxes too: a set whose cells lie inside them (an annotated occluder in
-front) is scored down by (1 - claimed share)^claimed_power.
+front) is scored down by (1 - claimed share)^claimed_power. (e) When the chosen set still leaks
+on most sides it touches, the object may have merged into the background behind it (a far chair
+whose rear legs are nearer the wall than the depth-step threshold): the box is segmented again
+with finer steps, and a non-leaking choice more than keep_depth_m in front replaces the first.
 
 Both are then cleaned the same way: statistical outlier removal (mean kNN distance), HDBSCAN on a
 random subsample with the labels carried to every point by its nearest clustered neighbour,
@@ -438,82 +441,102 @@ def _box_foreground(
     z[gi, gj] = pts[:, 2]
     cand = np.zeros((gh, gw), dtype=bool)
     cand[gi[~floor_pt], gj[~floor_pt]] = True
-    # A cell is an edge when its depth differs from a 4-neighbour by more than the threshold;
-    # edge cells (depth steps and the flying pixels on them) are dropped, cutting the regions.
-    thr = np.maximum(cfg.edge_abs_m, cfg.edge_rel * z) * np.sqrt(s)
-    edge = np.zeros_like(cand)
-    dx = np.abs(np.diff(z, axis=1)) > np.minimum(thr[:, 1:], thr[:, :-1])
-    dx &= cand[:, 1:] & cand[:, :-1]
-    dy = np.abs(np.diff(z, axis=0)) > np.minimum(thr[1:], thr[:-1])
-    dy &= cand[1:] & cand[:-1]
-    edge[:, 1:] |= dx
-    edge[:, :-1] |= dx
-    edge[1:] |= dy
-    edge[:-1] |= dy
-    n_lab, lab = cv2.connectedComponents((cand & ~edge).astype(np.uint8), connectivity=4)
-    if n_lab <= 1:
+
+    def choose(edge_scale: float) -> tuple[np.ndarray, float, float] | None:
+        """Segment at edge thresholds x edge_scale and pick the object's regions: (foreground (N,)
+        bool over pts, the chosen set's leak, its mean depth m), or None when no edge cuts the box."""
+        # A cell is an edge when its depth differs from a 4-neighbour by more than the threshold;
+        # edge cells (depth steps and the flying pixels on them) are dropped, cutting the regions.
+        thr = np.maximum(cfg.edge_abs_m, cfg.edge_rel * z) * np.sqrt(s) * edge_scale
+        edge = np.zeros_like(cand)
+        dx = np.abs(np.diff(z, axis=1)) > np.minimum(thr[:, 1:], thr[:, :-1])
+        dx &= cand[:, 1:] & cand[:, :-1]
+        dy = np.abs(np.diff(z, axis=0)) > np.minimum(thr[1:], thr[:-1])
+        dy &= cand[1:] & cand[:-1]
+        edge[:, 1:] |= dx
+        edge[:, :-1] |= dx
+        edge[1:] |= dy
+        edge[:-1] |= dy
+        n_lab, lab = cv2.connectedComponents((cand & ~edge).astype(np.uint8), connectivity=4)
+        if n_lab <= 1:
+            return None
+        lab_pt = lab[gi, gj]
+        cnt = np.bincount(lab_pt, minlength=n_lab).astype(np.float64)
+        zsum = np.bincount(lab_pt, weights=pts[:, 2], minlength=n_lab)
+        cnt[0] = 0.0
+        zmean = np.where(cnt > 0, zsum / np.maximum(cnt, 1), np.inf)
+        big = cnt >= max(3.0, cfg.min_component_share * pts.shape[0])
+        if not np.any(big):
+            big = cnt == cnt.max()
+        z_near = zmean[big].min()
+        # The box is drawn around the object, so its centre is more likely on the object than an
+        # occluder or background entering from the sides: weight by the share of cells in the central
+        # half of the box.
+        central = (np.abs(gi - 0.5 * (gh - 1)) <= 0.25 * gh) & (np.abs(gj - 0.5 * (gw - 1)) <= 0.25 * gw)
+        c_share = np.bincount(lab_pt, weights=central.astype(np.float64), minlength=n_lab) / np.maximum(cnt, 1)
+        hits, tot = _region_leak(depth, bounds, s, z, lab, n_lab, cfg, plane, K_crop)  # (4, n_lab) each
+        # Each big region seeds a candidate set: it and the big regions at a similar depth that do
+        # not leak. A set is scored by its size, centrality and nearness as before, times
+        # (1 - leak)^leak_power and span^span_power: the object's visible pixels touch all four sides
+        # of its tight box, so the set's bounding box should fill the box.
+        leak_r = _side_mean_leak(hits, tot)
+        r_lo = np.full(n_lab, gh, dtype=np.int64)
+        r_hi = np.full(n_lab, -1, dtype=np.int64)
+        c_lo = np.full(n_lab, gw, dtype=np.int64)
+        c_hi = np.full(n_lab, -1, dtype=np.int64)
+        for k, sl in enumerate(find_objects(lab), start=1):
+            if sl is not None:
+                r_lo[k], r_hi[k], c_lo[k], c_hi[k] = sl[0].start, sl[0].stop - 1, sl[1].start, sl[1].stop - 1
+        c_cnt = c_share * cnt
+        # Cells inside other annotations' boxes (not boxes that hold most of ours: a sofa whose box
+        # covers this cup's says nothing): a set lying there is more likely one of those objects, an
+        # occluder in front with its own tight box, than ours, whose pixels reach our box's sides.
+        in_others = _cells_in_other_boxes(bounds, s, gh, gw, other_boxes, cfg.claimed_max_cover)
+        o_cnt = np.bincount(lab_pt, weights=in_others[gi, gj].astype(np.float64), minlength=n_lab)
+        # A region touching no side of the box and lying behind everything around it is background
+        # seen through the object (between a table's legs, through a chair's back): it may not seed.
+        seeds = np.flatnonzero(big)
+        if cfg.exclude_holes:
+            has_z = np.zeros((gh, gw), dtype=bool)
+            has_z[gi, gj] = True
+            nb = max(1, cfg.leak_band_cells)
+            at_side = (r_lo < nb) | (r_hi >= gh - nb) | (c_lo < nb) | (c_hi >= gw - nb)
+            hole = _hole_regions(lab, seeds, z, has_z, at_side, cfg)
+            if not np.all(hole[seeds]):
+                seeds = seeds[~hole[seeds]]
+        best_score, sel_lab, sel_leak = -1.0, None, 0.0
+        for seed in seeds:
+            members = big & (np.abs(zmean - zmean[seed]) <= cfg.keep_depth_m) & (leak_r <= cfg.leak_max)
+            members[seed] = True
+            n_set = cnt[members].sum()
+            leak = float(_side_mean_leak(hits[:, members].sum(1, keepdims=True),
+                                         tot[:, members].sum(1, keepdims=True))[0])
+            span_w = (c_hi[members].max() - c_lo[members].min() + 1) / gw
+            span = span_w * (r_hi[members].max() - r_lo[members].min() + 1) / gh
+            claimed = float(o_cnt[members].sum() / n_set)
+            sc = (
+                n_set * (cfg.central_weight + c_cnt[members].sum() / n_set)
+                * np.exp(-(zmean[seed] - z_near) / cfg.near_scale_m)
+                * (1.0 - leak) ** cfg.leak_power * span ** cfg.span_power * (1.0 - claimed) ** cfg.claimed_power
+            )
+            if sc > best_score:
+                best_score, sel_lab, sel_leak = sc, members, leak
+        fg = sel_lab[lab_pt]
+        return fg, sel_leak, float(pts[fg, 2].mean()) if fg.any() else np.inf
+
+    chosen = choose(1.0)
+    if chosen is None:
         return pts[~floor_pt], s, 0.0
-    lab_pt = lab[gi, gj]
-    cnt = np.bincount(lab_pt, minlength=n_lab).astype(np.float64)
-    zsum = np.bincount(lab_pt, weights=pts[:, 2], minlength=n_lab)
-    cnt[0] = 0.0
-    zmean = np.where(cnt > 0, zsum / np.maximum(cnt, 1), np.inf)
-    big = cnt >= max(3.0, cfg.min_component_share * pts.shape[0])
-    if not np.any(big):
-        big = cnt == cnt.max()
-    z_near = zmean[big].min()
-    # The box is drawn around the object, so its centre is more likely on the object than an
-    # occluder or background entering from the sides: weight by the share of cells in the central
-    # half of the box.
-    central = (np.abs(gi - 0.5 * (gh - 1)) <= 0.25 * gh) & (np.abs(gj - 0.5 * (gw - 1)) <= 0.25 * gw)
-    c_share = np.bincount(lab_pt, weights=central.astype(np.float64), minlength=n_lab) / np.maximum(cnt, 1)
-    hits, tot = _region_leak(depth, bounds, s, z, lab, n_lab, cfg, plane, K_crop)  # (4, n_lab) each
-    # Each big region seeds a candidate set: it and the big regions at a similar depth that do
-    # not leak. A set is scored by its size, centrality and nearness as before, times
-    # (1 - leak)^leak_power and span^span_power: the object's visible pixels touch all four sides
-    # of its tight box, so the set's bounding box should fill the box.
-    leak_r = _side_mean_leak(hits, tot)
-    r_lo = np.full(n_lab, gh, dtype=np.int64)
-    r_hi = np.full(n_lab, -1, dtype=np.int64)
-    c_lo = np.full(n_lab, gw, dtype=np.int64)
-    c_hi = np.full(n_lab, -1, dtype=np.int64)
-    for k, sl in enumerate(find_objects(lab), start=1):
-        if sl is not None:
-            r_lo[k], r_hi[k], c_lo[k], c_hi[k] = sl[0].start, sl[0].stop - 1, sl[1].start, sl[1].stop - 1
-    c_cnt = c_share * cnt
-    # Cells inside other annotations' boxes (not boxes that hold most of ours: a sofa whose box
-    # covers this cup's says nothing): a set lying there is more likely one of those objects, an
-    # occluder in front with its own tight box, than ours, whose pixels reach our box's sides.
-    in_others = _cells_in_other_boxes(bounds, s, gh, gw, other_boxes, cfg.claimed_max_cover)
-    o_cnt = np.bincount(lab_pt, weights=in_others[gi, gj].astype(np.float64), minlength=n_lab)
-    # A region touching no side of the box and lying behind everything around it is background
-    # seen through the object (between a table's legs, through a chair's back): it may not seed.
-    seeds = np.flatnonzero(big)
-    if cfg.exclude_holes:
-        has_z = np.zeros((gh, gw), dtype=bool)
-        has_z[gi, gj] = True
-        nb = max(1, cfg.leak_band_cells)
-        at_side = (r_lo < nb) | (r_hi >= gh - nb) | (c_lo < nb) | (c_hi >= gw - nb)
-        hole = _hole_regions(lab, seeds, z, has_z, at_side, cfg)
-        if not np.all(hole[seeds]):
-            seeds = seeds[~hole[seeds]]
-    best_score, sel_lab = -1.0, None
-    for seed in seeds:
-        members = big & (np.abs(zmean - zmean[seed]) <= cfg.keep_depth_m) & (leak_r <= cfg.leak_max)
-        members[seed] = True
-        n_set = cnt[members].sum()
-        leak = float(_side_mean_leak(hits[:, members].sum(1, keepdims=True), tot[:, members].sum(1, keepdims=True))[0])
-        span_w = (c_hi[members].max() - c_lo[members].min() + 1) / gw
-        span = span_w * (r_hi[members].max() - r_lo[members].min() + 1) / gh
-        claimed = float(o_cnt[members].sum() / n_set)
-        sc = (
-            n_set * (cfg.central_weight + c_cnt[members].sum() / n_set)
-            * np.exp(-(zmean[seed] - z_near) / cfg.near_scale_m)
-            * (1.0 - leak) ** cfg.leak_power * span ** cfg.span_power * (1.0 - claimed) ** cfg.claimed_power
-        )
-        if sc > best_score:
-            best_score, sel_lab = sc, members
-    fg = sel_lab[lab_pt]
+    fg, leak, z_set = chosen
+    # The chosen set running on outside the box on most sides it touches may be background that
+    # the object merged into, e.g. a far chair whose back legs are closer to the wall than the step
+    # threshold (~0.4 m at 7 m): segment again with finer steps and take that choice when it does
+    # not leak and is a nearer surface (more than keep_depth_m in front, so not a piece of the
+    # first choice). Not by score: a merged region is larger, and size outweighs its leak penalty.
+    if leak > cfg.leak_max and cfg.resegment_edge_scale < 1.0:
+        finer = choose(cfg.resegment_edge_scale)
+        if finer is not None and finer[1] <= cfg.leak_max and z_set - finer[2] > cfg.keep_depth_m:
+            fg = finer[0]
     if fg.sum() == 0:
         return pts[:0], s, 0.0
 
