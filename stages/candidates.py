@@ -153,8 +153,9 @@ def fit_to_row(fit: FitResult, obj: dict, generator: str, pts: ObjectPoints, mod
 @register_stage
 class CandidatesStage(ShardStage):
     name = "candidates"
-    version = 6  # 2: round footprints, boundary compensation, per-side leak; 3: thin-side bound probe; 4: holes;
-    # 5: other annotations' boxes claim their cells; 6: box-only second segmentation when the choice leaks
+    version = 7  # 2: round footprints, boundary compensation, per-side leak; 3: thin-side bound probe; 4: holes;
+    # 5: other annotations' boxes claim their cells; 6: box-only second segmentation when the choice leaks;
+    # 7: yaw hypotheses scored on a strided subset
     after = ("geometry",)
     inputs = ("images", "geometry", "objects")
     outputs = (RawCandidateRow, ObjectPointsRow)

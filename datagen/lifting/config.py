@@ -141,6 +141,10 @@ class RansacPcaConfig(BaseModel):
 
     max_points: int = Field(1024, gt=0, description="points used by the fit (random subsample)")
     n_hypotheses: int = Field(96, gt=0, description="RANSAC yaw hypotheses drawn from point pairs")
+    score_max_points: int = Field(
+        512, gt=0, description="(ours) the yaw hypotheses are scored on an evenly strided subset of at most this "
+        "many points; the local refinement around the best uses all",
+    )
     min_pair_frac: float = Field(
         0.15, ge=0.0, description="a hypothesis pair is at least this share of the footprint's extent apart"
     )

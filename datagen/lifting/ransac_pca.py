@@ -373,7 +373,10 @@ def fit_ransac_pca(
     dist = float(np.median(np.linalg.norm(P, axis=1)))
     eps = cfg.inlier_m + cfg.inlier_rel * dist
     q = cfg.extent_quantile
-    scores = rectangle_fit_scores(xz, thetas, eps, q)
+    # Ranking ~100 hypotheses needs far fewer points than placing the best one: score them on a
+    # strided subset (row-major or random order, so it stays spread over the object), refine on all.
+    step = max(1, int(np.ceil(n / cfg.score_max_points)))
+    scores = rectangle_fit_scores(xz[::step], thetas, eps, q)
     best = float(thetas[int(np.argmax(scores))])
     fine = best + np.deg2rad(np.linspace(-cfg.refine_deg, cfg.refine_deg, cfg.refine_steps))
     fscores = rectangle_fit_scores(xz, fine, eps, q)
