@@ -3,7 +3,7 @@
 Issue 3's bars: refined ransac_pca (after translate + rotate) reaches median 3D IoU >= 0.5 with masks
 and box-only, and box-only its share of IoU >= 0.5 is at least 15 points above tight_pca_baseline's;
 sparse depth is reported too. Measured on `--preset eval` scenes (seeds 7 / 11 / 5; seed 7 is this
-session's set), box-only: 0.524 / 0.507 / 0.542 (masks 0.66 / 0.60 / 0.65), so the box-only bar
+session's set), box-only: 0.523 / 0.507 / 0.531 (masks 0.66 / 0.60 / 0.65), so the box-only bar
 holds with little margin on seed 11; the regression floors below are what CI holds the code to
 beside the bars.
 """
