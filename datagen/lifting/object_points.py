@@ -441,6 +441,18 @@ def _box_foreground(
     z[gi, gj] = pts[:, 2]
     cand = np.zeros((gh, gw), dtype=bool)
     cand[gi[~floor_pt], gj[~floor_pt]] = True
+    # What does not depend on the segmentation, for both passes of ``choose``:
+    # The box is drawn around the object, so its centre is more likely on the object than an
+    # occluder or background entering from the sides: weight by the share of cells in the central
+    # half of the box.
+    central = (np.abs(gi - 0.5 * (gh - 1)) <= 0.25 * gh) & (np.abs(gj - 0.5 * (gw - 1)) <= 0.25 * gw)
+    # Cells inside other annotations' boxes (not boxes that hold most of ours: a sofa whose box
+    # covers this cup's says nothing): a set lying there is more likely one of those objects, an
+    # occluder in front with its own tight box, than ours, whose pixels reach our box's sides.
+    in_others = _cells_in_other_boxes(bounds, s, gh, gw, other_boxes, cfg.claimed_max_cover)
+    has_z = np.zeros((gh, gw), dtype=bool)
+    has_z[gi, gj] = True
+    nb = max(1, cfg.leak_band_cells)
 
     def choose(edge_scale: float) -> tuple[np.ndarray, float, float] | None:
         """Segment at edge thresholds x edge_scale and pick the object's regions: (foreground (N,)
@@ -469,10 +481,6 @@ def _box_foreground(
         if not np.any(big):
             big = cnt == cnt.max()
         z_near = zmean[big].min()
-        # The box is drawn around the object, so its centre is more likely on the object than an
-        # occluder or background entering from the sides: weight by the share of cells in the central
-        # half of the box.
-        central = (np.abs(gi - 0.5 * (gh - 1)) <= 0.25 * gh) & (np.abs(gj - 0.5 * (gw - 1)) <= 0.25 * gw)
         c_share = np.bincount(lab_pt, weights=central.astype(np.float64), minlength=n_lab) / np.maximum(cnt, 1)
         hits, tot = _region_leak(depth, bounds, s, z, lab, n_lab, cfg, plane, K_crop)  # (4, n_lab) each
         # Each big region seeds a candidate set: it and the big regions at a similar depth that do
@@ -488,18 +496,11 @@ def _box_foreground(
             if sl is not None:
                 r_lo[k], r_hi[k], c_lo[k], c_hi[k] = sl[0].start, sl[0].stop - 1, sl[1].start, sl[1].stop - 1
         c_cnt = c_share * cnt
-        # Cells inside other annotations' boxes (not boxes that hold most of ours: a sofa whose box
-        # covers this cup's says nothing): a set lying there is more likely one of those objects, an
-        # occluder in front with its own tight box, than ours, whose pixels reach our box's sides.
-        in_others = _cells_in_other_boxes(bounds, s, gh, gw, other_boxes, cfg.claimed_max_cover)
         o_cnt = np.bincount(lab_pt, weights=in_others[gi, gj].astype(np.float64), minlength=n_lab)
         # A region touching no side of the box and lying behind everything around it is background
         # seen through the object (between a table's legs, through a chair's back): it may not seed.
         seeds = np.flatnonzero(big)
         if cfg.exclude_holes:
-            has_z = np.zeros((gh, gw), dtype=bool)
-            has_z[gi, gj] = True
-            nb = max(1, cfg.leak_band_cells)
             at_side = (r_lo < nb) | (r_hi >= gh - nb) | (c_lo < nb) | (c_hi >= gw - nb)
             hole = _hole_regions(lab, seeds, z, has_z, at_side, cfg)
             if not np.all(hole[seeds]):
