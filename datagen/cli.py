@@ -175,6 +175,8 @@ def _run(ws: Workspace, stages: list[str], set_, force_stages, executor, workers
     ]
     print_rows(rows, title="run summary", out=out)
     for s in report.stages:
+        for w in s.warnings:
+            err_console.print(f"  {s.stage}: warning: {w}", markup=False, highlight=False)
         for line in s.summary.get("lines", []):
             out.print(f"  {s.stage}: {line}", markup=False, highlight=False)
     outcome = run_outcome(report, error_kinds(ws, empty_stages(report)))
@@ -713,15 +715,20 @@ def synth(
     preset: Annotated[str | None, typer.Option("--preset", help="eval: the pinned benchmark setting")] = None,
     width: Annotated[int, typer.Option("--width")] = 640,
     height: Annotated[int, typer.Option("--height")] = 480,
+    camera_tilt_deg: Annotated[float | None, typer.Option(
+        "--camera-tilt-deg", help="cameras with random roll and pitch in [-D, D] degrees (about level)")] = None,
 ) -> None:
     """Render synthetic RGB-D scenes with ground-truth 3D boxes (COCO and Omni3D files).
 
-    Example: datagen synth scenes --scenes 20 --seed 1 --preset eval
+    Example: datagen synth scenes --scenes 20 --seed 1 --preset eval ; datagen synth tilted --camera-tilt-deg 20
     """
     from datagen.synth import generate_scenes
 
-    summary = generate_scenes(out, scenes, seed, sparse_depth=sparse_depth, preset=preset, width=width,
-                              height=height)
+    try:
+        summary = generate_scenes(out, scenes, seed, sparse_depth=sparse_depth, preset=preset, width=width,
+                                  height=height, camera_tilt_deg=camera_tilt_deg)
+    except ValueError as e:
+        _fail(str(e))
     console.print_json(json.dumps(summary, default=str))
 
 

@@ -24,7 +24,7 @@ from schemas.core import (
     StageRunRow,
     check_source_name,
 )
-from schemas.geometry import GeometryRow, GravitySource, KSource
+from schemas.geometry import GeometryRow
 from schemas.priors import PriorOrigin, SizeClass, SizePriorRow  # noqa: F401
 from schemas.sampling import SplitCategoryRow  # noqa: F401
 from schemas.selection import Quality, SelectionMethod, SelectionRow, SplitRow
@@ -46,8 +46,6 @@ __all__ = [
     "ErrorRow",
     "GTBox3D",
     "GeometryRow",
-    "GravitySource",
-    "KSource",
     "ImageRow",
     "ImageSourceRow",
     "IngestBatchRow",

@@ -1,15 +1,21 @@
 """Stage `geometry`: per image, metric depth, the working resolution, intrinsics and gravity
-(:mod:`datagen.lifting.geometry`; the depth comes from the ``geometry.depth_backend`` backend)."""
+(:mod:`datagen.lifting.geometry`; each from the backends ``[geometry]`` names). Images are processed in
+batches of ``geometry.batch_size``, so a model backend runs one batched call per batch."""
 
 from __future__ import annotations
 
 from typing import Any
 
 from datagen.config import Config, register_section
-from datagen.engine.contract import ShardStage, register_stage, rng_for
-from datagen.lifting.geometry import GeometryConfig, image_geometry, merge_source_facts
-from datagen.models.base import DepthBackend
-from datagen.models.registry import backend_settings, get_backend, with_backend_sections
+from datagen.engine.contract import GroupOutput, ShardStage, register_stage
+from datagen.lifting.geometry import (
+    GeometryBackends,
+    GeometryConfig,
+    geometry_batch,
+    load_geometry_backends,
+    merge_source_facts,
+)
+from datagen.models.registry import with_backend_sections
 from schemas import GeometryRow
 
 register_section("geometry", with_backend_sections(GeometryConfig, "geometry"))
@@ -18,24 +24,27 @@ register_section("geometry", with_backend_sections(GeometryConfig, "geometry"))
 @register_stage
 class GeometryStage(ShardStage):
     name = "geometry"
-    version = 2  # 2: the floor plane is the lowest large surface (floor_max_below_share)
+    # 2: the floor plane is the lowest large surface (floor_max_below_share)
+    # 3: ordered intrinsics / gravity backend lists; K_source / gravity_source are backend names
+    version = 3
     inputs = ("images", "image_sources")
     outputs = (GeometryRow,)
     config_section = "geometry"
 
-    depth: DepthBackend
+    backends: GeometryBackends
 
     def setup(self, config: Config) -> None:
-        cfg: GeometryConfig = config["geometry"]  # type: ignore[assignment]
-        cls = get_backend("depth", cfg.depth_backend)
-        self.depth = cls(backend_settings(config, cls), self.ws)  # type: ignore[assignment]
-        self.depth.setup(config)
+        self.backends = load_geometry_backends(config, self.ws)
+        self.warnings = list(self.backends.warnings)
 
-    def items(self, inputs, config):
+    def groups(self, inputs, config):
         facts = merge_source_facts(inputs["image_sources"].to_pylist())
-        for r in inputs["images"].to_pylist():
-            yield r["image_id"], {**r, **facts.get(r["image_id"], {})}
+        rows = [{**r, **facts.get(r["image_id"], {})} for r in inputs["images"].to_pylist()]
+        size = config["geometry"].batch_size  # type: ignore[attr-defined]
+        for s in range(0, len(rows), size):
+            batch = rows[s:s + size]
+            yield batch[0]["image_id"], batch
 
-    def process(self, image: dict[str, Any], config: Config) -> list[GeometryRow]:
-        rng = rng_for(config.workspace.seed, image["image_id"])
-        return [image_geometry(self.ws, image, config["geometry"], self.depth, rng)]  # type: ignore[arg-type]
+    def process_group(self, group: list[dict[str, Any]], config: Config) -> GroupOutput:
+        return geometry_batch(self.ws, group, config["geometry"], self.backends,  # type: ignore[arg-type]
+                              config.workspace.seed)

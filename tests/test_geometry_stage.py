@@ -49,18 +49,18 @@ def test_dataset_K_gravity_and_depth_artifact(tmp_path, scenes):
 
 
 def test_estimated_gravity_matches_the_dataset(tmp_path, scenes):
-    _, rows, gt = _ws(tmp_path, scenes, ["geometry.use_dataset_gravity=false"])
+    _, rows, gt = _ws(tmp_path, scenes, ['geometry.gravity_backends=["floor", "upright"]'])
     for image_id, r in rows.items():
-        assert r["gravity_source"] == "estimated" and r["gravity_inliers"] >= 300
+        assert r["gravity_source"] == "floor" and r["gravity_inliers"] >= 300
         angle = np.degrees(np.arccos(np.clip(np.dot(r["gravity_cam"], gt[image_id]["gravity_cam"]), -1, 1)))
         assert angle < 3.0, angle
 
 
 def test_fallbacks_default_K_and_upright(tmp_path, scenes):
-    _, rows, _ = _ws(tmp_path, scenes, ["geometry.use_dataset_intrinsics=false", "geometry.use_dataset_gravity=false",
-                                        "geometry.estimate_gravity=false"])
+    _, rows, _ = _ws(tmp_path, scenes, ['geometry.intrinsics_backends=["exif", "fallback"]',
+                                        'geometry.gravity_backends=["upright"]'])
     for r in rows.values():
-        assert r["K_source"] == "default" and r["gravity_source"] == "upright"
+        assert r["K_source"] == "fallback" and r["gravity_source"] == "upright"
         K = np.asarray(r["K_px"])
         assert K[0, 0] == K[1, 1] == 320 and (K[0, 2], K[1, 2]) == (159.5, 119.5)
         assert r["gravity_cam"] == [0.0, 1.0, 0.0]
@@ -82,7 +82,7 @@ def test_exif_focal_and_working_resolution(tmp_path, scenes):
     o3["annotations"][0]["bbox2D_tight"] = [2 * v for v in o3["annotations"][0]["bbox2D_tight"]]
     o3["annotations"][0].pop("segmentation", None)
     (src / "o3.json").write_text(json.dumps(o3))
-    ws = Workspace.init(tmp_path / "ws", ["geometry.use_dataset_intrinsics=false"])
+    ws = Workspace.init(tmp_path / "ws", ['geometry.intrinsics_backends=["exif", "fallback"]'])
     rep = ingest_omni3d(ws, src / "o3.json", src, depth_dir=src / "depth")
     assert rep.images_added == 1, rep.errors
     assert run_stages(ws, ["geometry"], workers=1).ok

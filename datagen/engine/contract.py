@@ -111,6 +111,9 @@ class ShardStage(Stage):
 
     kind = "shard"
     ws: Workspace
+    # Set by ``setup``: what the stage run should say once (e.g. a listed backend that was skipped);
+    # recorded in each shard's ``stage_runs.message`` and shown once by the runner's report.
+    warnings: list[str] = []
 
     def setup(self, config: Config) -> None:
         """Run once per worker before any shard (load a model)."""

@@ -41,6 +41,7 @@ class ShardOutcome:
     errors: int
     seconds: float
     message: str | None = None
+    warnings: tuple[str, ...] = ()
 
 
 # One set-up stage per (stage, workspace, config) and process: a worker keeps its loaded model
@@ -85,8 +86,10 @@ def execute_shard(ws_root: str, stage_name: str, shard: int, overrides: list[str
             n_rows += len(rows)
         write_errors(ws, stage_name, shard, errors)
         seconds = time.perf_counter() - t0
-        record_run(ws, stage_name, shard, "ok", input_key, n_rows, len(errors), seconds, None)
-        return ShardOutcome(stage_name, shard, True, n_rows, len(errors), seconds)
+        warnings = tuple(stage.warnings)
+        record_run(ws, stage_name, shard, "ok", input_key, n_rows, len(errors), seconds,
+                   ("warning: " + "; ".join(warnings)) if warnings else None)
+        return ShardOutcome(stage_name, shard, True, n_rows, len(errors), seconds, warnings=warnings)
     except Exception as e:  # noqa: BLE001 - a crashed shard is recorded, the others go on
         seconds = time.perf_counter() - t0
         msg = short_exception(e, with_trace=True)

@@ -33,6 +33,7 @@ class StageReport:
     seconds: float = 0.0
     failures: list[str] = field(default_factory=list)
     summary: dict[str, Any] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)  # each once, in the order first seen
 
 
 @dataclass
@@ -120,6 +121,7 @@ def run_stages(
                         rep.shards_run += 1
                         rep.rows += outcome.rows
                         rep.errors += outcome.errors
+                        rep.warnings.extend(w for w in outcome.warnings if w not in rep.warnings)
                         if not outcome.ok:
                             rep.shards_failed += 1
                             rep.failures.append(f"{name} shard {outcome.shard}: {outcome.message}")

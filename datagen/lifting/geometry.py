@@ -1,50 +1,147 @@
-"""Per-image geometry: metric depth, the working resolution, intrinsics and gravity.
+"""Per-image geometry: metric depth, the working resolution, intrinsics and gravity, each from a backend.
 
-- Depth comes from the configured depth backend (``sensor``: the ingested depth map). The working
-  resolution is the depth map's; K is rescaled to it.
-- Intrinsics: the dataset's K; else an EXIF focal length; else focal = max(H, W) with the
-  principal point at the centre. ``K_source`` says which.
-- Gravity: the dataset's when given; else a RANSAC floor-plane fit on the back-projected depth
-  (accepted when it has at least ``min_floor_inliers`` inliers); else an upright camera. The
-  floor plane is recorded in every case (objects standing on it extend down to it).
+- Depth comes from the depth backend ``geometry.depth_backend`` (``sensor``: the ingested depth map;
+  ``moge2``: MoGe-2 on the pixels; ``import``: depth someone computed already). The working
+  resolution is the depth map's; K is rescaled to it. A depth backend that is not ready is an error.
+- Intrinsics: the first of ``geometry.intrinsics_backends`` (default dataset, exif, depth_model,
+  fallback) that answers with confidence >= ``intrinsics_min_confidence``; ``K_source`` records its
+  name.
+- Gravity: the first of ``geometry.gravity_backends`` (default dataset, floor, vanishing, upright)
+  that answers with confidence >= ``gravity_min_confidence``. ``floor`` and ``vanishing`` are one step
+  (at the place of the first of them in the list): when both answer and agree within
+  ``gravity_agree_deg`` the result is their confidence-weighted mean (``gravity_source`` =
+  ``floor+vanishing``), else the more confident one. The floor search is centred on the vanishing
+  estimate when there is one. ``gravity_source`` records the answering backend.
+- A listed intrinsics or gravity backend that is not ready (missing dependency or checkpoint) is
+  skipped, with one warning per worker that the stage run records.
+- The floor plane (objects standing on it extend down to it) is recorded in every case: the
+  ``floor`` answer's when it agrees with the chosen gravity, else a fit centred on that gravity.
 - Depth is stored once per image as a content-addressed float32 .npy artifact in metres.
+
+Migration from the flags of schema 1: ``use_dataset_intrinsics = false`` drops ``dataset`` from
+``intrinsics_backends``; ``use_dataset_gravity = false`` drops ``dataset`` and ``estimate_gravity =
+false`` drops ``floor`` from ``gravity_backends`` (when the file does not set the lists itself).
+Old rows' ``K_source`` ``default`` reads as ``fallback``, ``model`` as ``depth_model``;
+``gravity_source`` ``estimated`` as ``floor``, ``model`` as ``perspectivefields``.
 """
 
 from __future__ import annotations
 
 import io
-from typing import Any
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from pydantic import Field
+from pydantic import Field, field_validator, model_validator
 
 from datagen.config import Section
-from datagen.geometry.camera import backproject_depth, default_intrinsics, scale_intrinsics
-from datagen.geometry.gravity import fit_ground_plane_ransac
-from datagen.models.base import DepthBackend, ImageInput
+from datagen.engine.contract import GroupOutput, ItemError, RowError, error_of, rng_for
+from datagen.geometry.camera import scale_intrinsics
+from datagen.models.base import (
+    BackendState,
+    DepthBackend,
+    DepthOutput,
+    GravityBackend,
+    GravityOutput,
+    ImageInput,
+    IntrinsicsBackend,
+)
 from datagen.store import Workspace
 from schemas import GeometryRow
+
+if TYPE_CHECKING:
+    from datagen.config import Config
+    from datagen.models.gravity import FloorGravity
+
+COMBINED = "floor+vanishing"
+LEGACY_FLAGS = ("use_dataset_intrinsics", "use_dataset_gravity", "estimate_gravity")
 
 
 class GeometryConfig(Section):
     """Depth, intrinsics and gravity per image."""
 
     depth_backend: str = Field(
-        "sensor", description="depth backend (see `datagen backends list`): sensor = the dataset's depth map"
+        "sensor", description="depth backend (see `datagen backends list`): sensor = the dataset's depth map, "
+        "moge2 = MoGe-2 metric depth, import = depth computed elsewhere ([geometry.import])"
     )
-    use_dataset_intrinsics: bool = Field(True, description="use the dataset's K when it has one")
-    use_dataset_gravity: bool = Field(True, description="use the dataset's gravity when it has one")
-    estimate_gravity: bool = Field(True, description="fit the floor plane when the dataset gives no gravity")
+    intrinsics_backends: list[str] = Field(
+        ["dataset", "exif", "depth_model", "fallback"],
+        description="intrinsics backends in order; the first that answers wins (depth_model = the depth "
+        "backend's K, fallback = focal max(H, W) at the centre)",
+    )
+    gravity_backends: list[str] = Field(
+        ["dataset", "floor", "vanishing", "upright"],
+        description="gravity backends in order; the first that answers wins; floor and vanishing are combined "
+        "when both answer",
+    )
+    intrinsics_min_confidence: float = Field(0.3, ge=0, le=1, description="an intrinsics answer below this "
+                                             "confidence counts as none")
+    gravity_min_confidence: float = Field(0.2, ge=0, le=1, description="a gravity answer below this confidence "
+                                          "counts as none")
+    gravity_agree_deg: float = Field(5.0, gt=0, description="floor and vanishing within this angle: their "
+                                     "confidence-weighted mean, else the more confident one")
+    batch_size: int = Field(8, gt=0, description="images per batched backend call (a GPU depth model's batch)")
     gravity_max_angle_deg: float = Field(30.0, description="floor normals within this angle of the camera's down")
     gravity_distance_m: float = Field(0.03, description="RANSAC inlier distance to the floor plane")
     gravity_iterations: int = Field(256, description="RANSAC hypotheses for the floor plane")
-    min_floor_inliers: int = Field(300, description="fewer floor inliers than this: assume an upright camera")
+    min_floor_inliers: int = Field(300, description="fewer floor inliers than this: no floor plane")
     gravity_stride: int = Field(4, description="pixel stride of the point cloud used for the floor fit")
     floor_max_below_share: float | None = Field(
         0.02, ge=0.0, le=1.0,
         description="(ours) the floor is the lowest large surface: a plane with more than this share of the low points "
         "under it is refused (a bed or table top filling the view); none: the plane with most inliers",
     )
+    floor_full_share: float = Field(0.2, gt=0, le=1, description="floor inliers' share of the depth points that "
+                                    "gives the floor answer full confidence")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _migrate_flags(cls, data: Any) -> Any:
+        """The boolean flags of the first geometry config become entries of the ordered lists."""
+        if not isinstance(data, dict) or not any(k in data for k in LEGACY_FLAGS):
+            return data
+        data = dict(data)
+        use_k = data.pop("use_dataset_intrinsics", True)
+        use_g = data.pop("use_dataset_gravity", True)
+        est_g = data.pop("estimate_gravity", True)
+        if "intrinsics_backends" not in data and not use_k:
+            data["intrinsics_backends"] = ["exif", "depth_model", "fallback"]
+        if "gravity_backends" not in data and (not use_g or not est_g):
+            data["gravity_backends"] = [n for n in ["dataset", "floor", "vanishing", "upright"]
+                                        if not (n == "dataset" and not use_g) and not (n == "floor" and not est_g)]
+        return data
+
+    @field_validator("depth_backend")
+    @classmethod
+    def _known_depth(cls, v: str) -> str:
+        _check_names("depth", [v], "geometry.depth_backend")
+        return v
+
+    @field_validator("intrinsics_backends")
+    @classmethod
+    def _known_intrinsics(cls, v: list[str]) -> list[str]:
+        _check_names("intrinsics", v, "geometry.intrinsics_backends")
+        return v
+
+    @field_validator("gravity_backends")
+    @classmethod
+    def _known_gravity(cls, v: list[str]) -> list[str]:
+        _check_names("gravity", v, "geometry.gravity_backends")
+        return v
+
+
+def _check_names(kind: str, names: list[str], key: str) -> None:
+    from datagen.models.registry import backends
+
+    if not names:
+        raise ValueError(f"{key}: name at least one {kind} backend")
+    if len(set(names)) != len(names):
+        raise ValueError(f"{key}: {names} names a backend twice")
+    known = backends(kind)
+    for n in names:
+        if n not in known:
+            raise ValueError(f"{key}: unknown {kind} backend {n!r}; known: {', '.join(known)}")
 
 
 FACTS = ("K_px", "gravity_cam", "depth_path", "depth_scale")
@@ -71,50 +168,247 @@ def save_depth_artifact(ws: Workspace, depth_m: np.ndarray) -> str:
     return ws.write_artifact("depth", buf.getvalue(), ".npy")
 
 
-def image_geometry(ws: Workspace, image: dict[str, Any], cfg: GeometryConfig, depth_backend: DepthBackend,
-                   rng: np.random.Generator) -> GeometryRow:
-    """The ``geometry`` row of one image (``image``: its images row merged with its source facts)."""
-    depth = depth_backend.predict([ImageInput(image["image_id"], image)])[0].depth_m
-    h, w = depth.shape
-    sx, sy = w / image["width"], h / image["height"]
+# -- backends of one worker ----------------------------------------------------------------------
+@dataclass
+class GeometryBackends:
+    """The set-up backends of one worker: the depth backend, the ready intrinsics and gravity
+    backends in list order, the floor fitter that records the floor plane, and the warnings about
+    listed backends that were skipped."""
 
-    if cfg.use_dataset_intrinsics and image.get("K_px") is not None:
-        K0, k_source = np.asarray(image["K_px"], dtype=np.float64), "dataset"
-    elif image.get("exif_focal_px"):
-        f = float(image["exif_focal_px"])
-        K0 = np.array([[f, 0, (image["width"] - 1) / 2], [0, f, (image["height"] - 1) / 2], [0, 0, 1.0]])
-        k_source = "exif"
-    else:
-        K0, k_source = default_intrinsics(image["width"], image["height"]), "default"
-    K = scale_intrinsics(K0, sx, sy)
+    depth: DepthBackend
+    intrinsics: list[IntrinsicsBackend]
+    gravity: list[GravityBackend]
+    floor: FloorGravity
+    warnings: list[str] = field(default_factory=list)
 
-    # The floor plane gives gravity when the dataset has none, and tells the fitters where the
-    # floor is (objects standing on it extend down to it) in every case.
-    inliers, floor_normal, floor_offset = None, None, None
-    g_data = image.get("gravity_cam") if cfg.use_dataset_gravity else None
-    if cfg.estimate_gravity or g_data is not None:
-        approx = np.asarray(g_data, dtype=np.float64) if g_data is not None else np.array([0.0, 1.0, 0.0])
-        pts, _ = backproject_depth(depth, K, stride=max(1, cfg.gravity_stride))
-        normal, offset, n_in = fit_ground_plane_ransac(
-            pts, approx_down=approx, max_angle_deg=cfg.gravity_max_angle_deg,
-            distance_threshold=cfg.gravity_distance_m, iterations=cfg.gravity_iterations,
-            rng=rng, max_below_share=cfg.floor_max_below_share,
-        )
-        inliers = int(n_in)
-        if n_in >= cfg.min_floor_inliers and np.isfinite(offset):
-            floor_normal, floor_offset = [float(x) for x in normal], float(offset)
-    if g_data is not None:
-        g, g_source = np.asarray(g_data, dtype=np.float64), "dataset"
-    elif floor_normal is not None:
-        g, g_source = np.asarray(floor_normal), "estimated"
-    else:
-        g, g_source = np.array([0.0, 1.0, 0.0]), "upright"
-    g = g / np.linalg.norm(g)
-    valid = float(np.mean(np.isfinite(depth) & (depth > 0)))
-    return GeometryRow(
-        image_id=image["image_id"], shard=image["shard"], depth_artifact=save_depth_artifact(ws, depth),
-        depth_backend=cfg.depth_backend, working_width=w, working_height=h, working_scale=float(sx),
-        K_px=K.tolist(), K_source=k_source, gravity_cam=g.tolist(), gravity_source=g_source,
-        gravity_inliers=inliers, floor_normal=floor_normal, floor_offset_m=floor_offset,
-        valid_depth_share=valid,
-    )
+    @property
+    def needs_rgb(self) -> bool:
+        return any(b.needs_rgb for b in [self.depth, *self.intrinsics, *self.gravity])
+
+
+def load_geometry_backends(config: Config, ws: Workspace | None) -> GeometryBackends:
+    """Set up the backends ``config['geometry']`` names. The depth backend must be ready (else the
+    error names what is missing); a listed intrinsics or gravity backend that is not ready is skipped
+    with a warning."""
+    from datagen.models.gravity import FloorGravity
+    from datagen.models.registry import backend_settings, get_backend
+
+    cfg: GeometryConfig = config["geometry"]  # type: ignore[assignment]
+    root = ws.root if ws is not None else None
+    dcls = get_backend("depth", cfg.depth_backend)
+    depth = dcls(backend_settings(config, dcls), ws)
+    depth.setup(config)  # raises, naming the missing package or checkpoint
+    warnings: list[str] = []
+    chosen: dict[str, list] = {"intrinsics": [], "gravity": []}
+    for kind, names in (("intrinsics", cfg.intrinsics_backends), ("gravity", cfg.gravity_backends)):
+        for name in names:
+            cls = get_backend(kind, name)
+            settings = backend_settings(config, cls)
+            st = cls.status(settings, root)
+            if st.state is not BackendState.ready:
+                warnings.append(f"{kind} backend {name!r} skipped: {st.state} ({st.detail})")
+                continue
+            inst = cls(settings, ws)
+            inst.setup(config)
+            chosen[kind].append(inst)
+    if not chosen["intrinsics"]:
+        raise RuntimeError(f"no intrinsics backend of geometry.intrinsics_backends = {cfg.intrinsics_backends} is "
+                           f"ready: {'; '.join(warnings)}")
+    if not chosen["gravity"]:
+        raise RuntimeError(f"no gravity backend of geometry.gravity_backends = {cfg.gravity_backends} is ready: "
+                           f"{'; '.join(warnings)}")
+    floor = next((b for b in chosen["gravity"] if b.name == "floor"), None)
+    if floor is None:
+        floor = FloorGravity(None, ws)
+        floor.setup(config)
+    return GeometryBackends(depth, chosen["intrinsics"], chosen["gravity"], floor, warnings)  # type: ignore[arg-type]
+
+
+# -- one batch of images --------------------------------------------------------------------------
+def load_rgb(row: dict[str, Any]) -> np.ndarray:
+    """(H, W, 3) uint8 pixels of an image row, at its recorded size (raise RowError when unreadable)."""
+    from PIL import Image
+
+    path = Path(row["file_path"])
+    try:
+        with Image.open(path) as im:
+            rgb = np.asarray(im.convert("RGB"))
+    except Exception as e:  # noqa: BLE001 - any decoder failure is this image's
+        raise RowError("unreadable_image", f"{path} ({row['image_id']}): cannot read the image: {e}") from None
+    if rgb.shape[:2] != (row["height"], row["width"]):
+        raise RowError("image_size_mismatch", f"{path} ({row['image_id']}): the file is {rgb.shape[1]}x{rgb.shape[0]} "
+                       f"px, ingest recorded {row['width']}x{row['height']}")
+    return rgb
+
+
+def _check_depth(im: ImageInput, out: DepthOutput) -> DepthOutput:
+    d = np.asarray(out.depth_m)
+    if d.ndim != 2 or min(d.shape) < 1:
+        raise RowError("bad_depth", f"{im.row['file_path']} ({im.image_id}): depth of shape {d.shape}, expected (h, w)")
+    d = np.where(np.isfinite(d) & (d > 0), d, 0.0).astype(np.float32)
+    return DepthOutput(d, None if out.K_px is None else np.asarray(out.K_px, dtype=np.float64),
+                       None if out.gravity_cam is None else np.asarray(out.gravity_cam, dtype=np.float64))
+
+
+def predict_depth(backend: DepthBackend, inputs: list[ImageInput]) -> list[DepthOutput | ItemError]:
+    """The batch's depth; when the batched call fails, each image alone, so one bad image fails alone."""
+    try:
+        outs = backend.predict(inputs)
+        if len(outs) != len(inputs):
+            raise RuntimeError(f"depth backend {backend.name!r} returned {len(outs)} outputs for {len(inputs)} images")
+        return [_check_depth(im, o) for im, o in zip(inputs, outs, strict=True)]
+    except Exception as batch_error:  # noqa: BLE001
+        if len(inputs) == 1:
+            return [error_of(inputs[0].image_id, batch_error)]
+    results: list[DepthOutput | ItemError] = []
+    for im in inputs:
+        try:
+            results.append(_check_depth(im, backend.predict([im])[0]))
+        except Exception as e:  # noqa: BLE001
+            results.append(error_of(im.image_id, e))
+    return results
+
+
+def _valid_K(K: np.ndarray | None) -> bool:
+    return (K is not None and np.shape(K) == (3, 3) and bool(np.all(np.isfinite(K)))
+            and K[0, 0] > 0 and K[1, 1] > 0)
+
+
+def _unit_or_none(g: np.ndarray | None) -> np.ndarray | None:
+    if g is None:
+        return None
+    g = np.asarray(g, dtype=np.float64).reshape(-1)
+    n = float(np.linalg.norm(g)) if g.shape == (3,) else 0.0
+    return g / n if n > 0 and np.isfinite(n) else None
+
+
+def angle_deg(a: np.ndarray, b: np.ndarray) -> float:
+    """Angle (degrees) between two 3-vectors."""
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    c = float(a @ b / (np.linalg.norm(a) * np.linalg.norm(b)))
+    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+
+
+def combine_gravity(floor: GravityOutput | None, vanishing: GravityOutput | None, min_confidence: float,
+                    agree_deg: float) -> tuple[np.ndarray, str, float] | None:
+    """(gravity (3,), source, confidence) from the floor and vanishing answers, or None when neither
+    answers with ``min_confidence``: both within ``agree_deg`` -> their confidence-weighted mean
+    (``floor+vanishing``, the larger confidence), else the more confident one."""
+    answers = []
+    for name, o in (("floor", floor), ("vanishing", vanishing)):
+        g = _unit_or_none(o.gravity_cam) if o is not None else None
+        if g is not None and o.confidence >= min_confidence:
+            answers.append((name, g, float(o.confidence)))
+    if not answers:
+        return None
+    if len(answers) == 2 and angle_deg(answers[0][1], answers[1][1]) <= agree_deg:
+        (_, g1, c1), (_, g2, c2) = answers
+        g = g1 * c1 + g2 * c2
+        return g / np.linalg.norm(g), COMBINED, max(c1, c2)
+    name, g, c = max(answers, key=lambda a: a[2])
+    return g, name, c
+
+
+def geometry_batch(ws: Workspace, images: list[dict[str, Any]], cfg: GeometryConfig, b: GeometryBackends,
+                   seed: int) -> GroupOutput:
+    """The ``geometry`` rows of a batch of images (each its images row merged with its source facts);
+    a failing image becomes an error item and the others go on."""
+    out = GroupOutput()
+    inputs: list[ImageInput] = []
+    for r in images:
+        try:
+            inputs.append(ImageInput(r["image_id"], r, load_rgb(r) if b.needs_rgb else None))
+        except Exception as e:  # noqa: BLE001
+            out.errors.append(error_of(r["image_id"], e))
+    depth_outs = predict_depth(b.depth, inputs) if inputs else []
+    ok: list[ImageInput] = []
+    for im, d in zip(inputs, depth_outs, strict=True):
+        if isinstance(d, ItemError):
+            out.errors.append(d)
+        else:
+            im.depth = d
+            ok.append(im)
+    n = len(ok)
+    if not n:
+        return out
+
+    # Intrinsics at the original resolution, then at the working one.
+    K0: list[np.ndarray | None] = [None] * n
+    k_src: list[str] = [""] * n
+    for backend in b.intrinsics:
+        todo = [i for i in range(n) if K0[i] is None]
+        if not todo:
+            break
+        for i, o in zip(todo, backend.estimate([ok[i] for i in todo]), strict=True):
+            if _valid_K(o.K_px) and o.confidence >= cfg.intrinsics_min_confidence:
+                K0[i], k_src[i] = np.asarray(o.K_px, dtype=np.float64), backend.name
+    depths = [im.depth.depth_m for im in ok]  # type: ignore[union-attr]
+    K_work: list[np.ndarray | None] = []
+    for im, K, d in zip(ok, K0, depths, strict=True):
+        h, w = d.shape
+        K_work.append(None if K is None else scale_intrinsics(K, w / im.row["width"], h / im.row["height"]))
+    rngs = [rng_for(seed, im.image_id) for im in ok]
+
+    # Gravity: walk the list; floor and vanishing form one step.
+    grav: list[tuple[np.ndarray, str, float] | None] = [None] * n
+    floor_out: list[GravityOutput | None] = [None] * n
+    names = {g.name for g in b.gravity}
+    pair_done = False
+    for backend in b.gravity:
+        todo = [i for i in range(n) if grav[i] is None and K_work[i] is not None]
+        if not todo:
+            break
+        sub = ([ok[i] for i in todo], [depths[i] for i in todo], [K_work[i] for i in todo], [rngs[i] for i in todo])
+        if backend.name in ("floor", "vanishing") and {"floor", "vanishing"} <= names:
+            if pair_done:
+                continue
+            pair_done = True
+            van = next(g for g in b.gravity if g.name == "vanishing")
+            flo = next(g for g in b.gravity if g.name == "floor")
+            v_rngs = [rng_for(seed, f"{ok[i].image_id}/vanishing") for i in todo]
+            v_outs = van.estimate(sub[0], sub[1], sub[2], v_rngs)
+            approx = [_unit_or_none(v.gravity_cam) if v.confidence >= cfg.gravity_min_confidence else None
+                      for v in v_outs]
+            f_outs = flo.estimate(*sub, approx_down=approx)  # type: ignore[call-arg]
+            for i, f, v in zip(todo, f_outs, v_outs, strict=True):
+                floor_out[i] = f
+                grav[i] = combine_gravity(f, v, cfg.gravity_min_confidence, cfg.gravity_agree_deg)
+            continue
+        outs = backend.estimate(*sub)
+        for i, o in zip(todo, outs, strict=True):
+            if backend.name == "floor":
+                floor_out[i] = o
+            g = _unit_or_none(o.gravity_cam)
+            if g is not None and o.confidence >= cfg.gravity_min_confidence:
+                grav[i] = (g, backend.name, float(o.confidence))
+
+    for i, im in enumerate(ok):
+        row = im.row
+        if K_work[i] is None:
+            out.errors.append(ItemError(im.image_id, "no_intrinsics", f"{row['file_path']} ({im.image_id}): no "
+                                        f"intrinsics backend of {cfg.intrinsics_backends} answered (add fallback)"))
+            continue
+        if grav[i] is None:
+            out.errors.append(ItemError(im.image_id, "no_gravity", f"{row['file_path']} ({im.image_id}): no gravity "
+                                        f"backend of {cfg.gravity_backends} answered (add upright)"))
+            continue
+        g, g_src, _ = grav[i]  # type: ignore[misc]
+        # The floor plane for the fitters: the floor answer's when it agrees with the gravity chosen,
+        # else a fit centred on that gravity.
+        f = floor_out[i]
+        if f is None or f.floor is None or angle_deg(f.floor[0], g) > cfg.gravity_agree_deg:
+            f = b.floor.fit(depths[i], K_work[i], rng_for(seed, im.image_id), approx_down=g)  # type: ignore[arg-type]
+        floor_normal = floor_offset = None
+        if f.floor is not None:
+            floor_normal, floor_offset = [float(x) for x in f.floor[0]], float(f.floor[1])
+        inliers = int(f.diagnostics["inliers"]) if "inliers" in f.diagnostics else None
+        d = depths[i]
+        h, w = d.shape
+        out.rows.append(GeometryRow(
+            image_id=im.image_id, shard=row["shard"], depth_artifact=save_depth_artifact(ws, d),
+            depth_backend=cfg.depth_backend, working_width=w, working_height=h,
+            working_scale=float(w / row["width"]), K_px=K_work[i].tolist(), K_source=k_src[i],  # type: ignore[union-attr]
+            gravity_cam=[float(x) for x in g], gravity_source=g_src, gravity_inliers=inliers,
+            floor_normal=floor_normal, floor_offset_m=floor_offset, valid_depth_share=float(np.mean(d > 0)),
+        ))
+    return out

@@ -69,6 +69,7 @@ class Backend:
     requires: ClassVar[tuple[str, ...]] = ()  # importable modules the batched call needs
     checkpoint_keys: ClassVar[tuple[str, ...]] = ()  # config keys naming local checkpoint paths
     implemented: ClassVar[bool] = True
+    needs_rgb: ClassVar[bool] = False  # the batched call reads the image's pixels (ImageInput.rgb)
 
     def __init__(self, settings: BaseModel | None = None, ws: Workspace | None = None):
         self.settings = settings if settings is not None else self.config_model()
@@ -116,23 +117,28 @@ class Backend:
 
 # -- geometry ------------------------------------------------------------------------------------
 @dataclass
+class DepthOutput:
+    """Metric depth at the working resolution: ``depth_m`` (h, w) float32 metres, 0 = no value;
+    ``K_px`` (3, 3) the intrinsics the backend gives at that resolution (a model's prediction, an
+    import's K), when it has them; ``gravity_cam`` (3,) unit down vector in the camera frame, when
+    it has one (an import's). The ``depth_model`` intrinsics and gravity backends answer with them."""
+
+    depth_m: np.ndarray
+    K_px: np.ndarray | None = None
+    gravity_cam: np.ndarray | None = None
+
+
+@dataclass
 class ImageInput:
-    """One image as the geometry backends see it. ``rgb`` (H, W, 3) uint8 or None when the backend
-    needs no pixels; ``row`` the image's facts (images row merged with its sources' K, gravity,
-    depth path); sizes are those of the original image."""
+    """One image as the geometry backends see it. ``rgb`` (H, W, 3) uint8 at the original
+    resolution, or None when no configured backend needs pixels; ``row`` the image's facts (images
+    row merged with its sources' K, gravity, depth path); sizes are those of the original image.
+    ``depth`` is what the depth backend gave, set before the intrinsics and gravity backends run."""
 
     image_id: str
     row: dict[str, Any]
     rgb: np.ndarray | None = None
-
-
-@dataclass
-class DepthOutput:
-    """Metric depth at the working resolution: ``depth_m`` (h, w) float32 metres, 0 = no value;
-    ``K_px`` (3, 3) the intrinsics the model implies at that resolution, when it predicts them."""
-
-    depth_m: np.ndarray
-    K_px: np.ndarray | None = None
+    depth: DepthOutput | None = None
 
 
 @dataclass

@@ -72,11 +72,13 @@ def evaluation_only_generators() -> frozenset[str]:
 
 
 def stage_backends(stage: str) -> dict[str, type[Backend]]:
-    """Backends whose settings live under ``[<stage>.<name>]``, by name (names are unique per stage)."""
+    """Backends whose settings live under ``[<stage>.<name>]``, by name. Names of backends with
+    settings are unique per stage; backends without settings have no section, so two kinds may share
+    a name there (``intrinsics.dataset`` and ``gravity.dataset``)."""
     _load_entry_points()
     out: dict[str, type[Backend]] = {}
     for (_, name), cls in sorted(_REGISTERED.items()):
-        if cls.stage == stage:
+        if cls.stage == stage and cls.config_model is not NoSettings:
             if name in out and out[name] is not cls:
                 raise BackendError(f"two backends of stage {stage!r} are named {name!r}: their settings would "
                                    f"share [{stage}.{name}]")
@@ -88,7 +90,7 @@ def with_backend_sections(base: type[BaseModel], stage: str) -> type[BaseModel]:
     """``base`` plus one sub-section per backend of ``stage`` that has settings (``[<stage>.<name>]``)."""
     fields: dict[str, Any] = {
         name: (cls.config_model, Field(default_factory=cls.config_model, description=cls.description))
-        for name, cls in stage_backends(stage).items() if cls.config_model is not NoSettings
+        for name, cls in stage_backends(stage).items()
     }
     clash = sorted(set(fields) & set(base.model_fields))
     if clash:

@@ -37,9 +37,18 @@ ranges, the same noise models, and has no share targets.
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
-from datagen.synth.presets import DEFAULT_PRESET, EVAL_PRESET, PRESETS, DepthNoise, LidarNoise, SynthPreset
+from datagen.synth.presets import (
+    DEFAULT_PRESET,
+    EVAL_PRESET,
+    PRESETS,
+    DepthNoise,
+    LidarNoise,
+    SynthPreset,
+    get_preset,
+)
 from datagen.synth.writer import write_dataset
 
 __all__ = [
@@ -61,6 +70,7 @@ def generate_scenes(
     preset: str | None = None,
     width: int = 640,
     height: int = 480,
+    camera_tilt_deg: float | None = None,
 ) -> dict:
     """Render ``n_scenes`` scenes at ``width`` x ``height`` px into ``out_dir`` and return a summary.
 
@@ -70,6 +80,16 @@ def generate_scenes(
     counts of images / annotations / categories and the full preset, plus wall-clock
     ``seconds`` and ``seconds_per_scene`` (the copy written to synth_summary.json has no timings).
     Same seed -> same bytes of every file on the same machine.
+
+    ``camera_tilt_deg`` D: cameras with roll and pitch drawn uniformly in [-D, D] degrees about level
+    (instead of the preset's pitch range and roll), e.g. to measure gravity estimators; the GT K,
+    gravity and depth stay exact. The preset in the summary records the ranges used.
     """
-    return write_dataset(Path(out_dir), n_scenes, seed, sparse_depth=sparse_depth, preset=preset,
+    p = get_preset(preset)
+    if camera_tilt_deg is not None:
+        if not 0.0 <= camera_tilt_deg < 90.0:
+            raise ValueError(f"camera_tilt_deg must be in [0, 90), got {camera_tilt_deg}")
+        p = dataclasses.replace(p, pitch_deg=(-float(camera_tilt_deg), float(camera_tilt_deg)),
+                                roll_deg=float(camera_tilt_deg))
+    return write_dataset(Path(out_dir), n_scenes, seed, sparse_depth=sparse_depth, preset=p,
                          width=width, height=height)
