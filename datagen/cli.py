@@ -513,6 +513,39 @@ def eval_candidates_cmd(
     print_rows([{"step": k, **v} for k, v in report["best_of"].items()], title="best of candidates (oracle)")
 
 
+@eval_app.command("geometry")
+def eval_geometry_cmd(
+    gt: Annotated[Path, typer.Option("--gt", help="Omni3D-format JSON with the GT K (and gravity_cam / boxes)")],
+    workspace: WorkspaceOpt = None,
+    gt_depth: Annotated[Path | None, typer.Option("--gt-depth", help="folder of GT depth maps (by image path or "
+                                                  "stem: .png x --gt-depth-scale, .npz mm, .npy m)")] = None,
+    gt_images: Annotated[Path | None, typer.Option("--gt-images", help="folder the GT file paths are relative to "
+                                                   "(default: the JSON's)")] = None,
+    gt_depth_scale: Annotated[float, typer.Option("--gt-depth-scale", help="metres per PNG unit")] = 0.001,
+    as_json: JsonOpt = False,
+) -> None:
+    """Depth (AbsRel, δ1), intrinsics (focal error %) and gravity (degrees) of the geometry rows against
+    ground truth, per image and summarised per backend.
+
+    Example: datagen eval geometry -w ws --gt scenes/omni3d.json --gt-depth scenes/depth --json
+    """
+    from datagen.evaluation.geometry import evaluate_geometry
+
+    ws = _open(workspace)
+    if not gt.is_file():
+        _fail(f"--gt {gt}: no such file")
+    report = evaluate_geometry(ws, gt, gt_depth=gt_depth, gt_images=gt_images, gt_depth_scale=gt_depth_scale)
+    if as_json:
+        print(json.dumps(report))
+        return
+    console.print(f"matched {report['matched']} images, {len(report['unmatched'])} without GT")
+    for what, metric in (("gravity", "degrees"), ("intrinsics", "focal error %")):
+        print_rows([{"backend": k, **v} for k, v in report[what].items()], title=f"{what} ({metric})")
+    print_rows([{"backend": k, **{f"abs_rel_{m}": v["abs_rel"].get(m) for m in ("n", "mean", "median")},
+                 **{f"delta1_{m}": v["delta1"].get(m) for m in ("mean",)}} for k, v in report["depth"].items()],
+               title="depth")
+
+
 @eval_app.command("predictions")
 def eval_predictions_cmd(
     predictions: Path,

@@ -68,6 +68,8 @@ class Omni3DImage(BaseModel):
     src_90_rotate: int
     src_flagged: bool
     datagen_id: str
+    gravity_cam: Vec3 | None = Field(None, description="(ours) unit down vector in the camera frame, the geometry "
+                                     "stage's; read back by `ingest omni3d` and the `import` depth backend")
 
 
 class Omni3DCategory(BaseModel):

@@ -17,7 +17,9 @@ defined for box-only annotations too), ``iscrowd`` the annotation's. Ids are den
 sorted string ids, kept beside them as ``datagen_id``; categories get one id map per export.
 
 Depth maps go beside the JSON as ``depth/{split}/{dataset_id}_{image_id}.npz`` (key ``depth``,
-float32 millimetres at the original image resolution, 0 = no measurement), WildDet3D's layout.
+float32 millimetres at the original image resolution, 0 = no measurement), WildDet3D's layout. Each
+image also carries our ``gravity_cam`` (the geometry stage's), so the export read back through the
+``import`` depth backend (layout ``wilddet3d``) gives the same geometry.
 
 The writer streams: rows come from DuckDB in batches and are written as they arrive, so memory
 does not grow with the export.
@@ -113,7 +115,7 @@ def _prepare(con, split: str) -> None:
 
 IMAGES_SQL = """
 SELECT e.int_id, i.image_id, i.file_path, i.width, i.height, g.K_px AS K_work, g.working_width,
-       g.working_height, g.depth_artifact, (SELECT min(source) FROM image_sources s WHERE s.image_id = i.image_id)
+       g.working_height, g.depth_artifact, g.gravity_cam, (SELECT min(source) FROM image_sources s WHERE s.image_id = i.image_id)
        AS source
 FROM export_image_ids e JOIN images i USING (image_id) LEFT JOIN geometry g USING (image_id)
 ORDER BY e.int_id
@@ -398,7 +400,8 @@ def export_split(ws: Workspace, split: str, out_dir: Path, fmt: str = "omni3d", 
                     w.write({"id": r["int_id"], "dataset_id": ids.get(r["source"], -1),
                              "dataset_name": r["source"], "file_path": _image_path(r, out_dir,
                              copy_images), "width": r["width"], "height": r["height"], "K": K,
-                             "src_90_rotate": 0, "src_flagged": False, "datagen_id": r["image_id"]})
+                             "src_90_rotate": 0, "src_flagged": False, "datagen_id": r["image_id"],
+                             **({"gravity_cam": r["gravity_cam"]} if r["gravity_cam"] is not None else {})})
                     report.images += 1
                     if depth and r["depth_artifact"]:
                         _write_depth(ws, r, out_dir / "depth" / split, ids.get(r["source"], -1))
@@ -496,7 +499,8 @@ def _export_parquet(ws, con, folder: Path, categories, report: ExportReport, dep
             images.append({"id": r["int_id"], "dataset_id": ids.get(r["source"], -1),
                            "dataset_name": r["source"], "file_path": r["file_path"],
                            "width": r["width"], "height": r["height"], "K": original_K(r).tolist(),
-                           "src_90_rotate": 0, "src_flagged": False, "datagen_id": r["image_id"]})
+                           "src_90_rotate": 0, "src_flagged": False, "datagen_id": r["image_id"],
+                           "gravity_cam": r["gravity_cam"]})
             if depth and r["depth_artifact"]:
                 _write_depth(ws, r, folder / "depth", ids.get(r["source"], -1))
                 report.depth_maps += 1

@@ -43,6 +43,7 @@ class VanishingResult:
     inliers: int
     candidates: int
     share: float
+    spread: float = 1.0
 
 
 def detect_segments(gray: np.ndarray, min_length_px: float = 0.0) -> np.ndarray:
@@ -84,6 +85,7 @@ def vertical_vanishing_gravity(
     iterations: int = 512,
     min_inliers: int = 4,
     full_inliers: int = 12,
+    full_spread: float = 0.1,
     refine_rounds: int = 3,
     rng: np.random.Generator | int | None = None,
 ) -> VanishingResult | None:
@@ -137,7 +139,7 @@ def vertical_vanishing_gravity(
     for _ in range(refine_rounds):
         if inl.sum() < 2:
             break
-        A = (normals[inl] * length[inl, None]).T @ normals[inl]
+        A = (normals[inl] * length[inl, None] ** 2).T @ normals[inl]
         ref = np.linalg.eigh(A)[1][:, 0]
         ref = ref if ref[1] >= 0 else -ref
         if ref[1] < cos_tilt:
@@ -150,6 +152,10 @@ def vertical_vanishing_gravity(
     if n_in < min_inliers:
         return None
     share = float(length[inl].sum() / length.sum())
-    confidence = share * min(1.0, n_in / float(full_inliers))
+    # How well the inliers' planes pin the direction down: planes of nearly parallel segments close
+    # together in the image all contain a whole fan of directions.
+    ev = np.linalg.eigvalsh((normals[inl] * (length[inl, None] ** 2)).T @ normals[inl])
+    spread = float(np.sqrt(max(ev[1], 0.0) / ev[2])) if ev[2] > 0 else 0.0
+    confidence = share * min(1.0, n_in / float(full_inliers)) * min(1.0, spread / full_spread)
     return VanishingResult(gravity_cam=best / np.linalg.norm(best), vp_px=best @ K.T, confidence=float(confidence),
-                           inliers=n_in, candidates=n_cand, share=share)
+                           inliers=n_in, candidates=n_cand, share=share, spread=spread)

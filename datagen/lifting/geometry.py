@@ -93,7 +93,11 @@ class GeometryConfig(Section):
         "under it is refused (a bed or table top filling the view); none: the plane with most inliers",
     )
     floor_full_share: float = Field(0.2, gt=0, le=1, description="floor inliers' share of the depth points that "
-                                    "gives the floor answer full confidence")
+                                    "gives the floor answer its full confidence")
+    floor_max_confidence: float = Field(
+        0.5, gt=0, le=1, description="(ours) the floor answer's confidence at most: a plane fit cannot tell a floor "
+        "from a large sloped surface (a duvet, a ramp), agreeing vertical edges rarely mislead, so a well-supported "
+        "vanishing answer wins a disagreement")
 
     @model_validator(mode="before")
     @classmethod

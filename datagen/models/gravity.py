@@ -8,8 +8,8 @@ answer whose confidence reaches ``geometry.gravity_min_confidence``, and combine
 - ``dataset``: the gravity a source gave (Omni3D ``gravity_cam``, our extension).
 - ``floor``: the normal of the RANSAC floor plane of the back-projected depth
   (:func:`datagen.geometry.gravity.fit_ground_plane_ransac`, settings ``geometry.gravity_*`` and
-  ``geometry.floor_*``); accepted with at least ``min_floor_inliers`` inliers; confidence = the
-  inliers' share of the depth points over ``floor_full_share``, at most 1.
+  ``geometry.floor_*``); accepted with at least ``min_floor_inliers`` inliers; confidence =
+  ``floor_max_confidence`` x min(1, the inliers' share of the depth points / ``floor_full_share``).
 - ``vanishing``: the vertical vanishing point of the image's line segments
   (:mod:`datagen.geometry.vanishing`, settings ``[geometry.vanishing]``), CPU only.
 - ``upright``: a level camera, (0, 1, 0); always answers.
@@ -86,7 +86,7 @@ class FloorGravity(GravityBackend):
         diag = {"inliers": float(n_in), "points": float(n_pts)}
         if n_in < cfg.min_floor_inliers or not np.isfinite(offset):
             return GravityOutput(None, 0.0, None, diag)
-        conf = min(1.0, (n_in / n_pts) / cfg.floor_full_share)
+        conf = cfg.floor_max_confidence * min(1.0, (n_in / n_pts) / cfg.floor_full_share)
         return GravityOutput(np.asarray(normal, dtype=np.float64), float(conf),
                              (np.asarray(normal, dtype=np.float64), float(offset)), diag)
 

@@ -101,14 +101,15 @@ def render(scene: Scene, rng: Rng, rgb_noise_std: float = 2.0) -> RenderOutput:
             c1, r1 = (int(np.clip(np.ceil(x) + 1, 0, n)) for x, n in ((box[2], W), (box[3], H)))
             in_boxes[r0:r1, c0:c1] = True
     subset = np.flatnonzero(in_boxes)
-    lx = rc.list_intersections(o3d.core.Tensor(np.ascontiguousarray(rays.reshape(-1, 6)[subset])))
-    ray_ids = subset[lx["ray_ids"].numpy().astype(np.int64)]
-    lx_owner = owner_arr[np.minimum(lx["geometry_ids"].numpy().astype(np.int64), n_geom)]
-    keep = lx_owner >= 0
     # A boolean (object, ray) table dedupes the several hits of one ray on one object (entry, exit,
     # parts) far faster than np.unique on the pairs.
     covered = np.zeros((len(scene.objects), H * W), dtype=bool)
-    covered[lx_owner[keep], ray_ids[keep]] = True
+    if subset.size:  # Open3D's list_intersections crashes on an empty ray set (no object in view)
+        lx = rc.list_intersections(o3d.core.Tensor(np.ascontiguousarray(rays.reshape(-1, 6)[subset])))
+        ray_ids = subset[lx["ray_ids"].numpy().astype(np.int64)]
+        lx_owner = owner_arr[np.minimum(lx["geometry_ids"].numpy().astype(np.int64), n_geom)]
+        keep = lx_owner >= 0
+        covered[lx_owner[keep], ray_ids[keep]] = True
     unoccluded = covered.sum(axis=1).astype(np.int64)
 
     # Shading: normals turned towards the camera, a ceiling point light with shadows, a little
