@@ -176,7 +176,8 @@ def test_unknown_backend_names_and_a_depth_backend_that_is_not_ready(tmp_path, t
 def test_first_config_flags_and_row_values_migrate():
     c = GeometryConfig.model_validate({"use_dataset_intrinsics": False, "use_dataset_gravity": False,
                                        "estimate_gravity": False})
-    assert c.intrinsics_backends == ["exif", "depth_model", "fallback"] and c.gravity_backends == ["vanishing", "upright"]
+    assert c.intrinsics_backends == ["exif", "depth_model", "fallback"]
+    assert c.gravity_backends == ["vanishing", "upright"]
     c = GeometryConfig.model_validate({"use_dataset_gravity": True, "estimate_gravity": True})
     assert c.gravity_backends == ["dataset", "floor", "vanishing", "upright"]
     row = dict(image_id="a", shard=0, depth_artifact="x.npy", depth_backend="sensor", working_width=2,

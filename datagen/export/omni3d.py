@@ -115,8 +115,8 @@ def _prepare(con, split: str) -> None:
 
 IMAGES_SQL = """
 SELECT e.int_id, i.image_id, i.file_path, i.width, i.height, g.K_px AS K_work, g.working_width,
-       g.working_height, g.depth_artifact, g.gravity_cam, (SELECT min(source) FROM image_sources s WHERE s.image_id = i.image_id)
-       AS source
+       g.working_height, g.depth_artifact, g.gravity_cam,
+       (SELECT min(source) FROM image_sources s WHERE s.image_id = i.image_id) AS source
 FROM export_image_ids e JOIN images i USING (image_id) LEFT JOIN geometry g USING (image_id)
 ORDER BY e.int_id
 """

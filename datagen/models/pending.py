@@ -9,18 +9,11 @@ from __future__ import annotations
 
 from datagen.models.base import (
     CandidateGenerator,
-    DepthBackend,
     GravityBackend,
     IntrinsicsBackend,
     Scorer,
     SuperResBackend,
 )
-
-
-class MoGe2Depth(DepthBackend):
-    name = "moge2"
-    description = "MoGe-2 metric depth (paper, 1024 long edge); adapter not written yet"
-    implemented = False
 
 
 class WildCameraIntrinsics(IntrinsicsBackend):
