@@ -9,23 +9,9 @@ from __future__ import annotations
 
 from datagen.models.base import (
     CandidateGenerator,
-    GravityBackend,
-    IntrinsicsBackend,
     Scorer,
     SuperResBackend,
 )
-
-
-class WildCameraIntrinsics(IntrinsicsBackend):
-    name = "wildcamera"
-    description = "WildCamera intrinsics (paper); adapter not written yet"
-    implemented = False
-
-
-class PerspectiveFieldsGravity(GravityBackend):
-    name = "perspectivefields"
-    description = "PerspectiveFields roll/pitch (paper); adapter not written yet"
-    implemented = False
 
 
 class RealEsrganSuperRes(SuperResBackend):

@@ -322,6 +322,8 @@ def _propose_floor(
     cam = scene.camera
     W, H = cam.width, cam.height
     r_bottom = _ground_distance(cam, cam.K[0, 2], H - 1)
+    if not np.isfinite(r_bottom) or r_bottom <= 0:
+        return None  # the image's bottom row misses the floor (a camera tilted up): nowhere to stand
     r_lo = max(0.8, 0.85 * r_bottom)
     r_hi = max(r_lo + 0.5, min(7.5, scene.room.y_max - 0.3))
     yaw = float(rng.uniform(0, 2 * np.pi))
