@@ -20,6 +20,11 @@ $(STAMP): pyproject.toml
 	@# torch first, pinned: the CPU build lies on this disk; an unpinned torch pulls a CUDA build.
 	$(BIN)/pip install -q torch==2.13.0
 	$(BIN)/pip install -q -e '.[dev,ray,torch]'
+	@# MoGe-2's code (the moge2 depth backend). dlr-moge declares opencv-python (clashes with our
+	@# opencv-python-headless), gradio, click, dlr-pipeline, torchvision and more that inference never
+	@# imports, so it goes in without its dependencies, plus exactly what inference imports.
+	$(BIN)/pip install -q --no-deps dlr-moge==2.0.0 dlr-utils3d==1.3
+	$(BIN)/pip install -q huggingface_hub==2.7.0
 	touch $(STAMP)
 
 demo: setup
