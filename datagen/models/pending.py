@@ -13,6 +13,12 @@ from datagen.models.base import (
     SuperResBackend,
 )
 
+# The geometry models became real adapters; these names keep entry points written before that
+# (``datagen.models.pending:MoGe2Depth``) resolving to them until the installed metadata is refreshed.
+from datagen.models.moge2 import MoGe2Depth  # noqa: E402,F401
+from datagen.models.perspectivefields import PerspectiveFieldsGravity  # noqa: E402,F401
+from datagen.models.wildcamera import WildCameraIntrinsics  # noqa: E402,F401
+
 
 class RealEsrganSuperRes(SuperResBackend):
     name = "realesrgan"
