@@ -222,7 +222,9 @@ def test_import_round_trip_of_our_own_export(tmp_path, tilted):
         np.testing.assert_allclose(rb["gravity_cam"], ra["gravity_cam"], atol=1e-9)
         da, db = np.load(ws1.abspath(ra["depth_artifact"])), np.load(ws2.abspath(rb["depth_artifact"]))
         assert np.abs(da - db).max() <= 0.001
-        np.testing.assert_allclose(rb["floor_normal"], ra["floor_normal"], atol=0.02)
+        assert (ra["floor_normal"] is None) == (rb["floor_normal"] is None)  # a camera tilted up sees no floor
+        if ra["floor_normal"] is not None:
+            np.testing.assert_allclose(rb["floor_normal"], ra["floor_normal"], atol=0.02)
 
 
 def test_import_folder_layout(tmp_path, tilted):
@@ -250,4 +252,4 @@ def test_import_folder_layout(tmp_path, tilted):
         assert (r["working_width"], r["working_height"], r["working_scale"]) == (160, 120, 0.5)
         assert r["K_source"] == "depth_model" and r["gravity_source"] == "depth_model"
         np.testing.assert_allclose(r["K_px"][0][0], im["K"][0][0] / 2)
-        np.testing.assert_allclose(r["gravity_cam"], im["gravity_cam"], atol=1e-9)
+        np.testing.assert_allclose(r["gravity_cam"], im["gravity_cam"], atol=1e-5)  # the JSON rounds to 1e-6
