@@ -176,6 +176,8 @@ def _run(ws: Workspace, stages: list[str], set_, force_stages, executor, workers
     ]
     print_rows(rows, title="run summary", out=out)
     for s in report.stages:
+        for w in s.warnings:
+            err_console.print(f"  {s.stage}: warning: {w}", markup=False, highlight=False)
         for line in s.summary.get("lines", []):
             out.print(f"  {s.stage}: {line}", markup=False, highlight=False)
     outcome = run_outcome(report, error_kinds(ws, empty_stages(report)))
@@ -520,6 +522,39 @@ def eval_candidates_cmd(
                    f"candidates: {r['with_candidates']} (best of candidates, 0 without)")
 
 
+@eval_app.command("geometry")
+def eval_geometry_cmd(
+    gt: Annotated[Path, typer.Option("--gt", help="Omni3D-format JSON with the GT K (and gravity_cam / boxes)")],
+    workspace: WorkspaceOpt = None,
+    gt_depth: Annotated[Path | None, typer.Option("--gt-depth", help="folder of GT depth maps (by image path or "
+                                                  "stem: .png x --gt-depth-scale, .npz mm, .npy m)")] = None,
+    gt_images: Annotated[Path | None, typer.Option("--gt-images", help="folder the GT file paths are relative to "
+                                                   "(default: the JSON's)")] = None,
+    gt_depth_scale: Annotated[float, typer.Option("--gt-depth-scale", help="metres per PNG unit")] = 0.001,
+    as_json: JsonOpt = False,
+) -> None:
+    """Depth (AbsRel, δ1), intrinsics (focal error %) and gravity (degrees) of the geometry rows against
+    ground truth, per image and summarised per backend.
+
+    Example: datagen eval geometry -w ws --gt scenes/omni3d.json --gt-depth scenes/depth --json
+    """
+    from datagen.evaluation.geometry import evaluate_geometry
+
+    ws = _open(workspace)
+    if not gt.is_file():
+        _fail(f"--gt {gt}: no such file")
+    report = evaluate_geometry(ws, gt, gt_depth=gt_depth, gt_images=gt_images, gt_depth_scale=gt_depth_scale)
+    if as_json:
+        print(json.dumps(report))
+        return
+    console.print(f"matched {report['matched']} images, {len(report['unmatched'])} without GT")
+    for what, metric in (("gravity", "degrees"), ("intrinsics", "focal error %")):
+        print_rows([{"backend": k, **v} for k, v in report[what].items()], title=f"{what} ({metric})")
+    print_rows([{"backend": k, **{f"abs_rel_{m}": v["abs_rel"].get(m) for m in ("n", "mean", "median")},
+                 **{f"delta1_{m}": v["delta1"].get(m) for m in ("mean",)}} for k, v in report["depth"].items()],
+               title="depth")
+
+
 @eval_app.command("predictions")
 def eval_predictions_cmd(
     predictions: Path,
@@ -726,15 +761,21 @@ def synth(
         "spinning LiDAR depth as uint16 mm)")] = None,
     width: Annotated[int | None, typer.Option("--width", help="default: the preset's (640, lidar 1242)")] = None,
     height: Annotated[int | None, typer.Option("--height", help="default: the preset's (480, lidar 375)")] = None,
+    camera_tilt_deg: Annotated[float | None, typer.Option(
+        "--camera-tilt-deg", help="cameras with random roll and pitch in [-D, D] degrees (about level)")] = None,
 ) -> None:
     """Render synthetic RGB-D scenes with ground-truth 3D boxes (COCO and Omni3D files).
 
-    Example: datagen synth scenes --scenes 20 --seed 1 --preset eval; datagen synth kitti --preset lidar
+    Example: datagen synth scenes --scenes 20 --seed 1 --preset eval; datagen synth kitti --preset lidar;
+    datagen synth tilted --camera-tilt-deg 20
     """
     from datagen.synth import generate_scenes
 
-    summary = generate_scenes(out, scenes, seed, sparse_depth=sparse_depth, preset=preset, width=width,
-                              height=height)
+    try:
+        summary = generate_scenes(out, scenes, seed, sparse_depth=sparse_depth, preset=preset, width=width,
+                                  height=height, camera_tilt_deg=camera_tilt_deg)
+    except ValueError as e:
+        _fail(str(e))
     console.print_json(json.dumps(summary, default=str))
 
 

@@ -9,30 +9,15 @@ from __future__ import annotations
 
 from datagen.models.base import (
     CandidateGenerator,
-    DepthBackend,
-    GravityBackend,
-    IntrinsicsBackend,
     Scorer,
     SuperResBackend,
 )
 
-
-class MoGe2Depth(DepthBackend):
-    name = "moge2"
-    description = "MoGe-2 metric depth (paper, 1024 long edge); adapter not written yet"
-    implemented = False
-
-
-class WildCameraIntrinsics(IntrinsicsBackend):
-    name = "wildcamera"
-    description = "WildCamera intrinsics (paper); adapter not written yet"
-    implemented = False
-
-
-class PerspectiveFieldsGravity(GravityBackend):
-    name = "perspectivefields"
-    description = "PerspectiveFields roll/pitch (paper); adapter not written yet"
-    implemented = False
+# The geometry models became real adapters; these names keep entry points written before that
+# (``datagen.models.pending:MoGe2Depth``) resolving to them until the installed metadata is refreshed.
+from datagen.models.moge2 import MoGe2Depth  # noqa: E402,F401
+from datagen.models.perspectivefields import PerspectiveFieldsGravity  # noqa: E402,F401
+from datagen.models.wildcamera import WildCameraIntrinsics  # noqa: E402,F401
 
 
 class RealEsrganSuperRes(SuperResBackend):
