@@ -57,7 +57,7 @@ def _fail(msg: str, code: int = EXIT_USAGE) -> None:
 def _open(workspace: Path | None) -> Workspace:
     try:
         return Workspace.open(workspace)
-    except WorkspaceError as e:
+    except (WorkspaceError, ConfigError) as e:  # opening reads datagen.toml
         _fail(str(e))
     raise AssertionError
 

@@ -3,6 +3,12 @@
 Stages register their section (``register_section``); ``datagen init`` writes every section with its
 defaults and a comment per key; ``--set section.key=value`` overrides a value for one run. A stage's
 config hash is the hash of its section, so changing a key reruns exactly the stages that read it.
+
+Validation is strict: every section and sub-section refuses unknown keys (``Section`` forbids extra
+keys) and non-finite floats, each key carries its range, and an unknown ``[section]`` in the file is
+refused. A config that does not validate raises :class:`ConfigError` with one line per bad key, each
+saying where the value came from (the file, ``--set section.key=value`` or the environment variable),
+the key, what is wrong and the value given; a file that is not TOML gives ``file:line:column``.
 """
 
 from __future__ import annotations
@@ -10,11 +16,14 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
+from urllib.parse import urlsplit
 
 import tomlkit
-from pydantic import BaseModel, Field, ValidationError
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError
+from pydantic_core import PydanticCustomError
 
 from datagen.plugins import load_plugins
 
@@ -28,7 +37,12 @@ class ConfigError(ValueError):
 
 class Section(BaseModel):
     """Base of every config section and sub-section: one pydantic model, one ``[section]`` table in
-    ``datagen.toml``, one comment per key (the field's description: what it does, its unit)."""
+    ``datagen.toml``, one comment per key (the field's description: what it does, its unit).
+
+    Unknown keys are refused (a typo must not fall back silently to a default), and so are inf and
+    nan in every float key (none of them documents a use for either)."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
 def register_section(name: str, model: type[BaseModel]) -> type[BaseModel]:
@@ -39,32 +53,127 @@ def register_section(name: str, model: type[BaseModel]) -> type[BaseModel]:
     return model
 
 
+# -- reusable checks ---------------------------------------------------------------------------------
+def check_order(model: BaseModel, lo: str, hi: str, strict: bool = False) -> None:
+    """Refuse ``model.lo > model.hi`` (``>=`` when ``strict``), naming both keys (call from a
+    ``model_validator(mode="after")``). The error carries the keys, so the message names where each came from."""
+    a, b = getattr(model, lo), getattr(model, hi)
+    if a is None or b is None or (a < b if strict else a <= b):
+        return
+    raise PydanticCustomError(
+        "key_order", "{lo} ({a}) must be less than {op}{hi} ({b})",
+        {"lo": lo, "hi": hi, "a": a, "b": b, "op": "" if strict else "or equal to ", "keys": f"{lo},{hi}"},
+    )
+
+
+def check_budget(keys: tuple[str, ...], what: str, value: float, limit: float, why: str) -> None:
+    """Refuse a combination of keys whose cost ``value`` (e.g. grid_steps^3 x points) exceeds ``limit``."""
+    if value <= limit:
+        return
+    raise PydanticCustomError(
+        "key_budget", "{what} = {value} exceeds {limit} ({why})",
+        {"what": what, "value": f"{value:,.0f}", "limit": f"{limit:,.0f}", "why": why, "keys": ",".join(keys)},
+    )
+
+
+def _http_url(value: str) -> str:
+    if value == "":
+        return value  # not configured
+    try:
+        parts = urlsplit(value)
+        parts.port  # noqa: B018 - raises on a port that is not a number
+    except ValueError as e:
+        raise ValueError(f"not a URL: {e}") from None
+    if parts.scheme not in ("http", "https") or not parts.hostname or any(c.isspace() for c in value):
+        raise ValueError("expected http(s)://host[:port][/path], or empty for not configured")
+    return value
+
+
+_MEMORY = re.compile(r"\s*(\d+(?:\.\d+)?(?:e\d+)?)\s*(%|[kmgt]i?b?|b)?\s*", re.IGNORECASE)
+_MEMORY_UNITS = {"b": 1, "k": 1e3, "m": 1e6, "g": 1e9, "t": 1e12, "ki": 2**10, "mi": 2**20, "gi": 2**30, "ti": 2**40}
+
+
+def _memory_size(value: str) -> str:
+    m = _MEMORY.fullmatch(value)
+    if not m or not m.group(2):
+        raise ValueError("expected a DuckDB memory size such as 2GB, 512MiB or 50% (of the machine's memory)")
+    number, unit = float(m.group(1)), m.group(2).lower()
+    if unit == "%":
+        if not 1 <= number <= 100:
+            raise ValueError("a share of the machine's memory must be between 1% and 100%")
+        return value
+    size = number * _MEMORY_UNITS[unit.removesuffix("b") or "b"]
+    if size < 16e6:
+        raise ValueError("expected at least 16MB (DuckDB cannot run a query in less)")
+    return value
+
+
+_MODULE = re.compile(r"[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*")
+_ENV_NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
+
+
+def _module_name(value: str) -> str:
+    if not _MODULE.fullmatch(value):
+        raise ValueError("not a Python module name (dotted identifiers, e.g. my_pkg.stages)")
+    return value
+
+
+def _env_name(value: str) -> str:
+    if value and not _ENV_NAME.fullmatch(value):
+        raise ValueError("not an environment variable name (letters, digits, underscores)")
+    return value
+
+
+HttpUrlOrEmpty = Annotated[str, AfterValidator(_http_url)]
+MemorySize = Annotated[str, AfterValidator(_memory_size)]
+ModuleName = Annotated[str, AfterValidator(_module_name)]
+EnvVarName = Annotated[str, AfterValidator(_env_name)]
+
+
+# -- the engine's own sections -----------------------------------------------------------------------
 class WorkspaceConfig(Section):
     seed: int = Field(0, description="seed of every random choice; each row's generator is seeded from (seed, row id)")
-    shard_size: int = Field(64, gt=0, description="images per shard, fixed at ingest time")
-    workers: int = Field(0, ge=0, description="worker processes of the local executor; 0 = number of cores")
+    shard_size: int = Field(
+        64, gt=0, le=1_000_000,
+        description="images per shard, fixed at ingest time (later ingests cut their new images with it; existing "
+        "shards never change)",
+    )
+    workers: int = Field(0, ge=0, le=1024, description="worker processes of the local executor; 0 = number of cores")
     executor: Literal["local", "ray"] = Field("local", description="local | ray")
-    ray_address: str = Field("", description="address of a running Ray cluster; empty starts a local one")
-    plugins: list[str] = Field(
+    ray_address: str = Field(
+        "", pattern=r"^\S*$", description="address of a running Ray cluster; empty starts a local one"
+    )
+    plugins: list[ModuleName] = Field(
         [], description="extra modules imported to register stages (installed stages are found by entry points)"
     )
 
 
 class IngestConfig(Section):
-    verify_images: str = Field(
+    verify_images: Literal["full", "header", "none"] = Field(
         "header", description="full (decode every image) | header (read size from the header) | none"
     )
-    link_iou: float = Field(0.7, description="2D IoU at which two sources' boxes of one category are one object")
-    flush_rows: int = Field(100_000, gt=0, description="rows buffered in memory before a staging part is written")
-    io_threads: int = Field(8, gt=0, description="threads reading and checking image and depth files")
-    memory_limit: str = Field("2GB", description="DuckDB memory limit of the ingest commit (sorts spill to disk)")
+    link_iou: float = Field(
+        0.7, gt=0.0, le=1.0, description="2D IoU at which two sources' boxes of one category are one object"
+    )
+    flush_rows: int = Field(
+        100_000, gt=0, le=10_000_000, description="rows buffered in memory before a staging part is written"
+    )
+    io_threads: int = Field(8, gt=0, le=256, description="threads reading and checking image and depth files")
+    memory_limit: MemorySize = Field(
+        "2GB", description="DuckDB memory limit of the ingest commit (sorts spill to disk)"
+    )
     annotations_per_part: int = Field(
-        500_000, gt=0, description="annotations per committed part (cut at shards; bounds commit memory)"
+        500_000, gt=0, le=100_000_000,
+        description="annotations per committed part (cut at shards; bounds commit memory)",
     )
 
 
 register_section("workspace", WorkspaceConfig)
 register_section("ingest", IngestConfig)
+
+
+# -- overrides ---------------------------------------------------------------------------------------
+Key = tuple[str, ...]
 
 
 def _parse_value(text: str) -> Any:
@@ -74,15 +183,35 @@ def _parse_value(text: str) -> Any:
         return text
 
 
-def _check_key(item: str, model: type[BaseModel], path: list[str]) -> None:
-    for i, name in enumerate(path):
+def _split_item(item: str) -> tuple[Key, str]:
+    """``"translate.grid_steps=5"`` -> (("translate", "grid_steps"), "5")."""
+    if "=" not in item or "." not in item.split("=", 1)[0]:
+        raise ConfigError(f"--set expects section.key=value, got {item!r}")
+    key, value = item.split("=", 1)
+    path = tuple(p.strip() for p in key.strip().split("."))
+    if not all(path):
+        raise ConfigError(f"--set expects section.key=value, got {item!r}")
+    return path, value.strip()
+
+
+def _unknown_key(label: str, where: Key, key: str, model: type[BaseModel]) -> str:
+    return (f"{label}: unknown key {key!r} in [{'.'.join(where)}]; "
+            f"known keys: {', '.join(sorted(model.model_fields))}")
+
+
+def _check_key(label: str, path: Key) -> None:
+    """Refuse an override of an unknown section, key or sub-key (with the known ones)."""
+    section, *keys = path
+    if section not in SECTIONS:
+        raise ConfigError(f"{label}: unknown section {section!r}; sections: {', '.join(sorted(SECTIONS))}")
+    model = SECTIONS[section]
+    for i, name in enumerate(keys):
         if name not in model.model_fields:
-            where = ".".join(path[:i]) or "the section"
-            raise ConfigError(f"--set {item!r}: unknown key {name!r} in {where}; keys: {sorted(model.model_fields)}")
+            raise ConfigError(_unknown_key(label, path[:i + 1], name, model))
         ann = model.model_fields[name].annotation
-        if i < len(path) - 1:
+        if i < len(keys) - 1:
             if not (isinstance(ann, type) and issubclass(ann, BaseModel)):
-                raise ConfigError(f"--set {item!r}: {name!r} has no sub-keys")
+                raise ConfigError(f"{label}: {'.'.join(path[:i + 2])} has no sub-keys")
             model = ann
 
 
@@ -91,22 +220,21 @@ def parse_overrides(items: list[str] | None, check: bool = True) -> dict[str, di
     Values are TOML literals, falling back to plain strings. ``check`` rejects unknown sections and keys."""
     out: dict[str, dict[str, Any]] = {}
     for item in items or []:
-        if "=" not in item or "." not in item.split("=", 1)[0]:
-            raise ConfigError(f"--set expects section.key=value, got {item!r}")
-        key, value = item.split("=", 1)
-        section, *path = key.strip().split(".")
-        if check and section not in SECTIONS:
-            raise ConfigError(f"--set {item!r}: unknown section {section!r}; sections: {sorted(SECTIONS)}")
+        path, value = _split_item(item)
         if check:
-            try:
-                _check_key(item, SECTIONS[section], path)
-            except ConfigError as e:
-                raise ConfigError(str(e).replace("in the section", f"in [{section}]")) from None
-        node = out.setdefault(section, {})
-        for name in path[:-1]:
-            node = node.setdefault(name, {})
-        node[path[-1]] = _parse_value(value.strip())
+            _check_key(f"--set {item}", path)
+        _assign(out, path, _parse_value(value))
     return out
+
+
+def _assign(data: dict[str, Any], path: Key, value: Any) -> None:
+    """Set one key: the value replaces what was there (a dict value is a key's value, not sub-keys to merge)."""
+    node = data
+    for name in path[:-1]:
+        if not isinstance(node.get(name), dict):
+            node[name] = {}
+        node = node[name]
+    node[path[-1]] = value
 
 
 def _deep_update(dst: dict[str, Any], src: dict[str, Any]) -> None:
@@ -115,6 +243,100 @@ def _deep_update(dst: dict[str, Any], src: dict[str, Any]) -> None:
             _deep_update(dst[k], v)
         else:
             dst[k] = v
+
+
+class Origins:
+    """Where each key's value came from: the file, an environment variable or a ``--set``, by key path."""
+
+    def __init__(self, default: str):
+        self.default = default
+        self.by_key: dict[Key, str] = {}
+
+    def set(self, path: Key, label: str) -> None:
+        for k in [k for k in self.by_key if k[:len(path)] == path]:
+            del self.by_key[k]  # the value below this key was replaced
+        self.by_key[path] = label
+
+    def of(self, path: Key) -> str | None:
+        for n in range(len(path), 0, -1):
+            if path[:n] in self.by_key:
+                return self.by_key[path[:n]]
+        return None
+
+    def label(self, paths: list[Key]) -> str:
+        """Where these keys came from: the distinct overrides (environment, ``--set``) among them, else the
+        file (an override is what turned a valid file invalid)."""
+        found = [o for o in dict.fromkeys(self.of(p) for p in paths) if o is not None and o != self.default]
+        return ", ".join(found) or self.default
+
+    def under(self, prefix: Key) -> list[Key]:
+        return [k for k in self.by_key if k[:len(prefix)] == prefix]
+
+
+# -- validation messages -----------------------------------------------------------------------------
+def _short(value: Any, limit: int = 80) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else text[:limit - 3] + "..."
+
+
+def _key_name(path: tuple) -> str:
+    out = ""
+    for p in path:
+        out += f"[{p}]" if isinstance(p, int) else (f".{p}" if out else str(p))
+    return out
+
+
+def _model_at(model: type[BaseModel], path: tuple) -> type[BaseModel] | None:
+    for name in path:
+        info = model.model_fields.get(name) if isinstance(name, str) else None
+        ann = info.annotation if info else None
+        if not (isinstance(ann, type) and issubclass(ann, BaseModel)):
+            return None
+        model = ann
+    return model
+
+
+def _error_lines(section: str, model: type[BaseModel], e: ValidationError, origins: Origins) -> list[str]:
+    """One line per pydantic error: origin, section.key, message, the value given (no pydantic URLs)."""
+    lines = []
+    for err in e.errors(include_url=False):
+        loc = (section, *err["loc"])
+        if err["type"] == "extra_forbidden":
+            where = _model_at(model, err["loc"][:-1]) or model
+            lines.append(_unknown_key(origins.label([loc]), loc[:-1], str(loc[-1]), where))
+            continue
+        msg = err["msg"].removeprefix("Value error, ").removeprefix("Assertion failed, ")
+        ctx = err.get("ctx") or {}
+        if "keys" in ctx:  # a check of several keys (check_order, check_budget): each may be the cause
+            keys = [(*loc, k) for k in str(ctx["keys"]).split(",")]
+            if err["type"] == "key_order":
+                msg = msg.replace(f"{ctx['lo']} (", f"{_key_name(keys[0])} (", 1)
+                msg = msg.replace(f"{ctx['hi']} (", f"{_key_name(keys[1])} (", 1)
+                lines.append(f"{origins.label(keys)}: {msg}")
+            else:
+                lines.append(f"{origins.label(keys)}: {_key_name(loc)}: {msg}")
+        elif len(loc) == 1 or not isinstance(err.get("input"), str | int | float | bool | list | None):
+            # A check of the whole section (or of a sub-section): any key set under it may be the cause.
+            lines.append(f"{origins.label(origins.under(loc) or [loc])}: {_key_name(loc)}: {msg}")
+        else:
+            lines.append(f"{origins.label([loc])}: {_key_name(loc)}: {msg} (given {_short(err['input'])})")
+    return lines
+
+
+def _unknown_keys_of_plain_models(model: type[BaseModel], data: Any, where: Key, origins: Origins) -> list[str]:
+    """Unknown keys under a (sub-)section whose model does not forbid them itself (a plugin's plain
+    ``BaseModel``, not a :class:`Section`): refused all the same, a typo must not become a default."""
+    if not isinstance(data, dict):
+        return []
+    lines = []
+    for key, value in data.items():
+        info = model.model_fields.get(key)
+        if info is None:
+            if model.model_config.get("extra") != "forbid":
+                lines.append(_unknown_key(origins.label([(*where, key)]), where, key, model))
+        elif isinstance(info.annotation, type) and issubclass(info.annotation, BaseModel):
+            lines += _unknown_keys_of_plain_models(info.annotation, value, (*where, key), origins)
+    return lines
 
 
 class Config:
@@ -138,33 +360,98 @@ class Config:
         return hashlib.sha256(payload.encode()).hexdigest()[:16]
 
     @classmethod
-    def from_dict(cls, data: dict[str, dict[str, Any]], origin: str = "config") -> Config:
-        sections = {}
+    def from_dict(cls, data: dict[str, dict[str, Any]], origin: str = "config",
+                  origins: Origins | None = None) -> Config:
+        """Validate every registered section of ``data``; refuse unknown sections. ``origin`` names the
+        source of keys without a recorded origin (``origins``): the file."""
+        origins = origins or Origins(origin)
+        unknown = sorted(k for k in data if k not in SECTIONS)
+        if unknown:
+            raise ConfigError("\n".join(
+                f"{origins.label([(k,)])}: unknown section [{k}]; known sections: {', '.join(sorted(SECTIONS))}"
+                for k in unknown))
+        sections, lines = {}, []
         for name, model in SECTIONS.items():
+            lines += _unknown_keys_of_plain_models(model, data.get(name, {}), (name,), origins)
             try:
                 sections[name] = model.model_validate(data.get(name, {}))
             except ValidationError as e:
-                raise ConfigError(f"{origin}: invalid [{name}] section:\n{e}") from None
+                lines += _error_lines(name, model, e, origins)
+        if lines:
+            raise ConfigError("\n".join(lines))
         return cls(sections)
+
+
+def _read_toml(path: Path) -> dict[str, Any]:
+    """The file's tables as plain dicts; a file that is not TOML is one line ``file:line:column: ...``."""
+    try:
+        text = path.read_bytes().decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"{path}: not valid TOML: not UTF-8 text (byte {e.start})") from None
+    except OSError as e:
+        raise ConfigError(f"{path}: cannot read: {e.strerror or e}") from None
+    try:
+        return tomlkit.parse(text).unwrap()
+    except tomlkit.exceptions.ParseError as e:
+        why = re.sub(r" at line \d+ col \d+$", "", str(e)).rstrip(".")
+        raise ConfigError(f"{path}:{e.line}:{e.col + 1}: not valid TOML: {why}") from None
+    except Exception as e:  # noqa: BLE001 - tomlkit raises a few other kinds; any is one line
+        raise ConfigError(f"{path}: not valid TOML: {e}") from None
+
+
+def _file_origins(node: dict[str, Any], label: str, origins: Origins, prefix: Key = ()) -> None:
+    for k, v in node.items():
+        origins.set((*prefix, k), label)
+        if isinstance(v, dict):
+            _file_origins(v, label, origins, (*prefix, k))
 
 
 def load_config(root: Path, overrides: list[str] | None = None) -> Config:
     """Read ``root/datagen.toml``, apply the environment's ``DATAGEN__*`` variables, then the ``--set``
-    overrides, and validate every section."""
+    overrides, and validate every section. Any error is a :class:`ConfigError` naming the file, the
+    variable or the ``--set`` it came from."""
     path = Path(root) / CONFIG_FILE
-    data: dict[str, dict[str, Any]] = {}
-    if path.exists():
+    data: dict[str, Any] = _read_toml(path) if path.exists() else {}
+    origins = Origins(str(path))
+    _file_origins(data, str(path), origins)
+    assignments = [(f"environment variable {var}", _env_path(key), value if var in ENV_ALIASES
+                    else _parse_value(value)) for var, key, value in env_override_items()]
+    for item in overrides or []:
+        key, value = _split_item(item)
+        assignments.append((f"--set {item}", key, _parse_value(value)))
+    for label, key, value in assignments:  # --set wins over the environment
+        _assign(data, key, value)
+        origins.set(key, label)
+    # Plugins register config sections, so they are imported before anything else is validated.
+    try:
+        plugins = WorkspaceConfig.model_validate(data.get("workspace", {})).plugins
+    except ValidationError as e:
+        raise ConfigError("\n".join(_error_lines("workspace", WorkspaceConfig, e, origins))) from None
+    load_plugins()  # the installed stages
+    for module in plugins:
         try:
-            data = tomlkit.parse(path.read_text()).unwrap()
-        except Exception as e:
-            raise ConfigError(f"{path}: not valid TOML: {e}") from None
-    # Plugins register config sections, so they are imported before anything is validated.
-    raw = parse_overrides(overrides, check=False)
-    plugins = raw.get("workspace", {}).get("plugins") or data.get("workspace", {}).get("plugins") or []
-    load_plugins(plugins)
-    env_overrides(data)
-    _deep_update(data, parse_overrides(overrides))  # --set wins over the environment
-    return Config.from_dict(data, origin=str(path))
+            load_plugins([module])
+        except ImportError as e:
+            raise ConfigError(f"{origins.label([('workspace', 'plugins')])}: workspace.plugins: cannot import "
+                              f"{module!r}: {e}") from None
+    for label, key, _ in assignments:
+        _check_key(label, key)
+    return Config.from_dict(data, origin=str(path), origins=origins)
+
+
+def config_changes(before: Config, after: Config) -> list[tuple[str, Any, Any]]:
+    """("section.key", before, after) for every leaf key whose value differs between two configs."""
+    out: list[tuple[str, Any, Any]] = []
+
+    def walk(a: Any, b: Any, key: str) -> None:
+        if isinstance(a, dict) and isinstance(b, dict):
+            for k in sorted(set(a) | set(b)):
+                walk(a.get(k), b.get(k), f"{key}.{k}" if key else k)
+        elif a != b:
+            out.append((key, a, b))
+
+    walk(before.to_dict(), after.to_dict(), "")
+    return out
 
 
 ENV_PREFIX = "DATAGEN__"
@@ -198,17 +485,41 @@ def env_override_items(environ: dict[str, str] | None = None) -> list[tuple[str,
     return out
 
 
+def _env_path(key: str) -> Key:
+    return tuple(key.split("."))
+
+
 def env_overrides(data: dict[str, dict[str, Any]], environ: dict[str, str] | None = None) -> None:
     """Apply the environment's config variables (:func:`env_override_items`) to ``data`` in place."""
     for var, key, value in env_override_items(environ):
-        try:
-            parsed = parse_overrides([f"{key}={value}"])
-        except ConfigError as e:
-            raise ConfigError(f"environment variable {var}: {e}") from None
-        if var in ENV_ALIASES:  # plain strings, never TOML
-            section, name = key.split(".")
-            parsed = {section: {name: value}}
-        _deep_update(data, parsed)
+        _check_key(f"environment variable {var}", _env_path(key))
+        _assign(data, _env_path(key), value if var in ENV_ALIASES else _parse_value(value))
+
+
+def range_text(info: Any) -> str:
+    """A field's numeric bounds as an interval, ``[1, 25]``, ``(0, 1]`` or ``>= 0``; "" when it has none."""
+    lo = hi = ""
+    for m in info.metadata:
+        if getattr(m, "gt", None) is not None:
+            lo = f"({m.gt}"
+        if getattr(m, "ge", None) is not None:
+            lo = f"[{m.ge}"
+        if getattr(m, "lt", None) is not None:
+            hi = f"{m.lt})"
+        if getattr(m, "le", None) is not None:
+            hi = f"{m.le}]"
+    if lo and hi:
+        return f"{lo}, {hi}"
+    if lo:
+        return (">= " if lo[0] == "[" else "> ") + lo[1:]
+    if hi:
+        return ("<= " if hi[-1] == "]" else "< ") + hi[:-1]
+    return ""
+
+
+def _comment(info: Any) -> str:
+    text, bounds = info.description or "", range_text(info)
+    return f"{text}; range {bounds}" if bounds and text else text
 
 
 def _render_model(model: BaseModel, table) -> None:
@@ -221,7 +532,7 @@ def _render_model(model: BaseModel, table) -> None:
             nested.append((key, value, info))
             continue
         if dumped[key] is None:
-            table.add(tomlkit.comment(f"{key} = (unset)  # {info.description or ''}"))
+            table.add(tomlkit.comment(f"{key} = (unset)  # {_comment(info)}"))
             continue
         if isinstance(dumped[key], dict):
             # Inline, so the key keeps its comment (a sub-table would drop it).
@@ -230,7 +541,7 @@ def _render_model(model: BaseModel, table) -> None:
         else:
             item = tomlkit.item(dumped[key])
         if info.description:
-            item.comment(info.description)
+            item.comment(_comment(info))
         table.add(key, item)
     for key, value, info in nested:
         sub = tomlkit.table()

@@ -15,7 +15,7 @@ from pydantic import Field
 
 from datagen.config import Config, Section
 from datagen.engine.contract import TableOutcome
-from datagen.models.registry import evaluation_only_generators
+from datagen.models.registry import GeneratorNames, evaluation_only_generators
 from datagen.sqltext import sql_list
 from datagen.store import Workspace
 
@@ -23,7 +23,7 @@ from datagen.store import Workspace
 class SelectConfig(Section):
     """Policy selection of one candidate per annotation."""
 
-    generator_priority: list[str] = Field(
+    generator_priority: GeneratorNames = Field(
         ["ransac_pca", "sam3d", "labelany3d", "3dmood", "detany3d", "prior_fit"],
         description="preferred generators first (paper: ascending human rejection rate)",
     )

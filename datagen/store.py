@@ -25,7 +25,7 @@ import duckdb
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from datagen.config import CONFIG_FILE, Config, load_config, render_toml
+from datagen.config import CONFIG_FILE, Config, ConfigError, config_changes, load_config, render_toml
 from datagen.plugins import load_plugins
 from datagen.sqltext import sql_str
 from datagen.views import VIEWS, views_in_order
@@ -83,6 +83,17 @@ class Workspace:
         if not cfg_path.exists():
             cfg = load_config(ws.root, overrides)
             _atomic_write_text(cfg_path, render_toml(cfg), ws.tmp_dir)
+        elif overrides:
+            # The file is kept; a --set that would change it is refused rather than dropped (it would
+            # otherwise look applied: a shard size given here would silently not be the workspace's).
+            changes = config_changes(load_config(ws.root), load_config(ws.root, overrides))
+            if changes:
+                raise ConfigError(
+                    f"{cfg_path} exists and init never rewrites it: --set {' --set '.join(overrides)} asks for "
+                    + ", ".join(f"{k} = {b!r}" for k, _, b in changes) + ", the file has "
+                    + ", ".join(f"{k} = {a!r}" for k, a, _ in changes) + f". Edit {CONFIG_FILE} to change a key "
+                    "for every later run (a new workspace.shard_size applies to images ingested from then on; "
+                    "existing shards never change), or pass --set to the commands it is for")
         for name in TABLES:
             ws.ensure_table(name)
         ws.refresh_catalog()

@@ -98,7 +98,8 @@ def test_set_overrides_and_errors(tmp_path):
         ws.config(["geometry.nope=1"])
     with pytest.raises(ConfigError, match="unknown section"):
         parse_overrides(["nosuch.key=1"])
-    with pytest.raises(ConfigError, match="invalid \\[workspace\\]"):
+    with pytest.raises(ConfigError, match="^--set workspace.shard_size=0: workspace.shard_size: Input should be "
+                                          "greater than 0 \\(given 0\\)$"):
         ws.config(["workspace.shard_size=0"])
 
 

@@ -18,11 +18,12 @@ from __future__ import annotations
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
-from pydantic import Field
+from pydantic import Field, model_validator
 
-from datagen.config import Config, Section
+from datagen.config import Config, Section, check_order
 from datagen.engine.contract import TableOutcome
 from datagen.geometry.camera import project_boxes, scale_boxes_xyxy
+from datagen.models.registry import GeneratorNames
 from datagen.store import Workspace
 from schemas import FilterResultRow, columns_to_table
 
@@ -30,12 +31,23 @@ from schemas import FilterResultRow, columns_to_table
 class RulesConfig(Section):
     """Rule filters applied to the final candidates (paper defaults)."""
 
-    edge_contact_max: float = Field(0.03, description="fail when this share of the projected box is outside the image")
-    occlusion_max: float = Field(0.15, description="fail RANSAC-PCA candidates occluded more than this")
-    occlusion_generators: list[str] = Field(["ransac_pca"], description="generators the occlusion rule applies to")
-    projection_ratio_min: float = Field(0.5, description="projected/2D width and height ratio lower bound")
-    projection_ratio_max: float = Field(1.5, description="projected/2D width and height ratio upper bound")
-    small_object_area: float = Field(0.005, description="2D box area / image area below this: small_object")
+    @model_validator(mode="after")
+    def _ordered(self) -> RulesConfig:
+        check_order(self, "projection_ratio_min", "projection_ratio_max")
+        return self
+
+    edge_contact_max: float = Field(
+        0.03, gt=0.0, le=1.0, description="fail when this share of the projected box is outside the image"
+    )
+    occlusion_max: float = Field(0.15, ge=0.0, le=1.0, description="fail RANSAC-PCA candidates occluded more than this")
+    occlusion_generators: GeneratorNames = Field(["ransac_pca"], description="generators the occlusion rule applies to")
+    projection_ratio_min: float = Field(
+        0.5, gt=0.0, le=1.0, description="projected/2D width and height ratio lower bound"
+    )
+    projection_ratio_max: float = Field(1.5, ge=1.0, description="projected/2D width and height ratio upper bound")
+    small_object_area: float = Field(
+        0.005, ge=0.0, le=1.0, description="2D box area / image area below this: small_object"
+    )
 
 
 RULES = ("edge_contact", "occlusion", "projection_ratio", "small_object")

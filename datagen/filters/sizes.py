@@ -36,10 +36,11 @@ import time
 from typing import Literal
 
 import pyarrow.compute as pc
-from pydantic import Field
+from pydantic import Field, model_validator
 
-from datagen.config import Config, Section
+from datagen.config import Config, MemorySize, Section, check_order
 from datagen.engine.contract import TableOutcome
+from datagen.models.registry import GeneratorNames
 from datagen.priors import effective_priors, priors_digest
 from datagen.sqltext import sql_list
 from datagen.store import Workspace
@@ -55,7 +56,7 @@ class SizesConfig(Section):
         "final_candidates",
         description="candidates table checked; candidate ids are shared across steps, so results apply to the id",
     )
-    generators: list[str] = Field([], description="generators checked; empty = every generator in the table")
+    generators: GeneratorNames = Field([], description="generators checked; empty = every generator in the table")
     fixed_tolerance: float = Field(1.5, gt=1.0, description="axis tolerance factor of fixed-size categories")
     variable_tolerance: float = Field(3.0, gt=1.0, description="axis tolerance factor of variable-size categories")
     fine_grained_fixed_tolerance: float = Field(2.5, gt=1.0, description="fixed-size tolerance, fine-grained sources")
@@ -68,8 +69,15 @@ class SizesConfig(Section):
     min_axis_proportion: float = Field(
         0.05, ge=0.0, lt=1.0, description="shortest/middle axis must be >= this (non-flat, non-elongated categories)"
     )
-    memory_limit: str = Field("2GB", description="DuckDB memory limit of the filter query (spills to ws/tmp)")
-    threads: int = Field(0, ge=0, description="DuckDB threads; 0 = all cores")
+    memory_limit: MemorySize = Field("2GB", description="DuckDB memory limit of the filter query (spills to ws/tmp)")
+    threads: int = Field(0, ge=0, le=1024, description="DuckDB threads; 0 = all cores")
+
+    @model_validator(mode="after")
+    def _ordered(self) -> SizesConfig:
+        # Variable-size categories get the wider tolerance: that is what tells them apart.
+        check_order(self, "fixed_tolerance", "variable_tolerance")
+        check_order(self, "fine_grained_fixed_tolerance", "fine_grained_variable_tolerance")
+        return self
 
 
 

@@ -19,7 +19,7 @@ from datagen.lifting.config import ObjectPointsConfig
 from datagen.lifting.context import ObjectTarget, fit_to_row, load_image_context, save_points_artifact
 from datagen.lifting.object_points import extract_object_points
 from datagen.models.base import CandidateGenerator
-from datagen.models.registry import backend_settings, generators, with_backend_sections
+from datagen.models.registry import backend_settings, check_generator_names, generators, with_backend_sections
 from datagen.store import Workspace, safe_name
 from schemas import ObjectPointsRow, Row
 
@@ -35,13 +35,7 @@ class CandidatesSection(Section):
     @field_validator("generators")
     @classmethod
     def _known(cls, names: list[str]) -> list[str]:
-        known = generators()
-        unknown = [n for n in names if n not in known]
-        if unknown:
-            raise ValueError(f"unknown generators {unknown}; registered: {sorted(known)}")
-        if len(set(names)) != len(names):
-            raise ValueError(f"generators listed twice: {names}")
-        return names
+        return check_generator_names(names)
 
 
 def candidates_config_model() -> type[BaseModel]:

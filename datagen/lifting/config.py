@@ -6,9 +6,9 @@ alpha = 0.5); the others were tuned on ``datagen.synth`` scenes and are marked a
 
 from __future__ import annotations
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
-from datagen.config import Section
+from datagen.config import Section, check_order
 
 
 class ObjectPointsConfig(Section):
@@ -18,7 +18,7 @@ class ObjectPointsConfig(Section):
     min_points: int = Field(30, gt=0, description="fewer cleaned points than this: the object is skipped (ValueError)")
     # Mask erosion (mask path).
     erosion_frac: float = Field(
-        0.06, ge=0.0, description="erosion radius as a share of the mask's equivalent radius sqrt(area / pi)"
+        0.06, ge=0.0, le=1.0, description="erosion radius as a share of the mask's equivalent radius sqrt(area / pi)"
     )
     erosion_max_px: int = Field(3, ge=0, description="largest erosion radius in px at the working resolution")
     erosion_min_keep: float = Field(
@@ -26,7 +26,8 @@ class ObjectPointsConfig(Section):
     )
     # Depth denoising (both paths, ours).
     denoise_radius_px: int = Field(
-        2, ge=0, description="each lifted pixel takes the median depth of its (2r+1)^2 window (mask pixels only on "
+        2, ge=0, le=8,
+        description="each lifted pixel takes the median depth of its (2r+1)^2 window (mask pixels only on "
         "the mask path): cuts sensor noise and flying pixels; 0 = off",
     )
     denoise_min_noise_rel: float = Field(
@@ -35,14 +36,15 @@ class ObjectPointsConfig(Section):
     )
     # Box path: background removal.
     box_grid_px: int = Field(
-        96, gt=8, description="box-only path: the box is segmented on a grid of about this many cells per side"
+        96, gt=8, le=1024, description="box-only path: the box is segmented on a grid of about this many cells per side"
     )
     edge_rel: float = Field(
         0.04, gt=0.0, description="box-only path: depth step between grid neighbours, as a share of depth, that cuts"
     )
     edge_abs_m: float = Field(0.04, gt=0.0, description="box-only path: smallest depth step (m) that cuts")
     min_component_share: float = Field(
-        0.02, ge=0.0, description="box-only path: smooth-depth regions smaller than this share of the box are dropped"
+        0.02, ge=0.0, le=1.0,
+        description="box-only path: smooth-depth regions smaller than this share of the box are dropped"
     )
     near_scale_m: float = Field(
         1.0, gt=0.0, description="box-only path: a region's score decays as exp(-(depth - nearest) / this)"
@@ -93,19 +95,23 @@ class ObjectPointsConfig(Section):
         0.03, gt=0.0, description="box-only path: points within this distance of (or below) the support plane are floor"
     )
     support_min_share: float = Field(
-        0.05, ge=0.0, description="box-only path: a support plane needs this share of the box's points as inliers"
+        0.05, ge=0.0, le=1.0,
+        description="box-only path: a support plane needs this share of the box's points as inliers"
     )
-    support_iterations: int = Field(96, gt=0, description="box-only path: RANSAC hypotheses of the support plane")
+    support_iterations: int = Field(
+        96, gt=0, le=100_000, description="box-only path: RANSAC hypotheses of the support plane"
+    )
     # Cleaning.
     sor_k: int = Field(8, gt=0, description="statistical outlier removal: neighbours per point")
     sor_std_ratio: float = Field(
         2.0, gt=0.0, description="statistical outlier removal: drop mean kNN distance > mean + this * std"
     )
     cluster_max_points: int = Field(
-        384, gt=10, description="HDBSCAN runs on a random subsample of this size; the rest take their nearest label"
+        384, gt=10, le=20_000,
+        description="HDBSCAN runs on a random subsample of this size; the rest take their nearest label"
     )
     hdbscan_min_cluster_share: float = Field(
-        0.05, gt=0.0, description="HDBSCAN min_cluster_size as a share of the clustered points"
+        0.05, gt=0.0, le=1.0, description="HDBSCAN min_cluster_size as a share of the clustered points"
     )
     hdbscan_min_samples: int = Field(8, gt=0, description="HDBSCAN min_samples")
     merge_gap_m: float = Field(
@@ -115,7 +121,7 @@ class ObjectPointsConfig(Section):
         6.0, ge=0.0, description="the linking gap is at least this many median sample spacings (sparse large objects)"
     )
     min_group_share: float = Field(
-        0.03, ge=0.0, description="linked groups smaller than this share of the clustered sample are dropped"
+        0.03, ge=0.0, le=1.0, description="linked groups smaller than this share of the clustered sample are dropped"
     )
     behind_m: float = Field(0.3, ge=0.0, description="a linked group this far (m) behind the object is dropped")
     behind_rel: float = Field(0.05, ge=0.0, description="plus this share of the object's depth")
@@ -127,7 +133,7 @@ class ObjectPointsConfig(Section):
         0.3, ge=0.0, le=1.0, description="if the kept clusters hold less than this share, clustering is not applied"
     )
     # Anchors.
-    n_anchors: int = Field(256, gt=0, description="anchor points sampled per object (paper: 256)")
+    n_anchors: int = Field(256, gt=0, le=65_536, description="anchor points sampled per object (paper: 256)")
     mahalanobis_alpha: float = Field(
         0.5, ge=0.0, description="anchor sampling weight exp(-alpha * d^2), d the Mahalanobis distance (paper: 0.5)"
     )
@@ -137,21 +143,28 @@ class ObjectPointsConfig(Section):
     )
     occluder_margin_rel: float = Field(0.03, ge=0.0, description="plus this share of the object's depth")
 
+    @model_validator(mode="after")
+    def _ordered(self) -> ObjectPointsConfig:
+        check_order(self, "min_points", "max_points")
+        return self
+
 
 class RansacPcaConfig(Section):
     """Gravity-aligned RANSAC rectangle fit of the footprint plus vertical extent."""
 
     max_points: int = Field(1024, gt=0, description="points used by the fit (random subsample)")
-    n_hypotheses: int = Field(96, gt=0, description="RANSAC yaw hypotheses drawn from point pairs")
+    n_hypotheses: int = Field(96, gt=0, le=10_000, description="RANSAC yaw hypotheses drawn from point pairs")
     score_max_points: int = Field(
         512, gt=0, description="(ours) the yaw hypotheses are scored on an evenly strided subset of at most this "
         "many points; the local refinement around the best uses all",
     )
     min_pair_frac: float = Field(
-        0.15, ge=0.0, description="a hypothesis pair is at least this share of the footprint's extent apart"
+        0.15, ge=0.0, le=1.0, description="a hypothesis pair is at least this share of the footprint's extent apart"
     )
-    refine_deg: float = Field(3.0, ge=0.0, description="half-width (deg) of the local yaw search around the best")
-    refine_steps: int = Field(13, gt=0, description="yaw samples of the local search")
+    refine_deg: float = Field(
+        3.0, ge=0.0, le=45.0, description="half-width (deg) of the local yaw search around the best"
+    )
+    refine_steps: int = Field(13, gt=0, le=1000, description="yaw samples of the local search")
     inlier_m: float = Field(0.03, gt=0.0, description="a point within this distance (m) of a rectangle edge is inlier")
     inlier_rel: float = Field(0.01, ge=0.0, description="plus this share of the object's distance to the camera")
     extent_quantile: float = Field(
@@ -164,7 +177,7 @@ class RansacPcaConfig(Section):
     )
     min_dim_m: float = Field(0.02, gt=0.0, description="smallest box dimension (m)")
     face_min_share: float = Field(
-        0.1, ge=0.0, description="a rectangle edge counts as a visible face with this share of the edge inliers"
+        0.1, ge=0.0, le=1.0, description="a rectangle edge counts as a visible face with this share of the edge inliers"
     )
     frustum_growth: bool = Field(
         True, description="(ours) grow the hidden far sides and the bottom until the projection fills the 2D box"
@@ -172,7 +185,10 @@ class RansacPcaConfig(Section):
     frustum_max_growth: float = Field(
         2.5, ge=0.0, description="(ours) largest growth of a hidden side, as a multiple of the box's largest extent"
     )
-    frustum_steps: int = Field(9, ge=2, description="(ours) grid values per grown side (joint grid, then refinement)")
+    frustum_steps: int = Field(
+        9, ge=2, le=25,
+        description="(ours) grid values per grown side (joint grid of steps^3, then refinement)",
+    )
     frustum_tol_px: float = Field(
         1.5, ge=0.0, description="(ours) gaps between projected and 2D box edges below this (px) do not count"
     )
@@ -190,7 +206,9 @@ class RansacPcaConfig(Section):
     round_fit: bool = Field(
         True, description="(ours) also fit a circle to the footprint; a round object gets the circle's square"
     )
-    round_hypotheses: int = Field(64, gt=0, description="(ours) RANSAC circle hypotheses from point triplets")
+    round_hypotheses: int = Field(
+        64, gt=0, le=10_000, description="(ours) RANSAC circle hypotheses from point triplets"
+    )
     round_eps_rel: float = Field(
         0.08, gt=0.0,
         description="(ours) circle vs rectangle are scored with eps = min(inlier eps, this share of the footprint)",
@@ -222,3 +240,8 @@ class BaselineConfig(Section):
     dbscan_eps_m: float = Field(0.1, gt=0.0, description="DBSCAN eps (m)")
     dbscan_min_samples: int = Field(8, gt=0, description="DBSCAN min_samples")
     min_points: int = Field(10, gt=0, description="fewer points than this in the box: ValueError")
+
+    @model_validator(mode="after")
+    def _ordered(self) -> BaselineConfig:
+        check_order(self, "min_points", "max_points")
+        return self

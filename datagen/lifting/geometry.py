@@ -16,12 +16,13 @@ import io
 from typing import Any
 
 import numpy as np
-from pydantic import Field
+from pydantic import Field, field_validator
 
 from datagen.config import Section
 from datagen.geometry.camera import backproject_depth, default_intrinsics, scale_intrinsics
 from datagen.geometry.gravity import fit_ground_plane_ransac
 from datagen.models.base import DepthBackend, ImageInput
+from datagen.models.registry import check_backend_name
 from datagen.store import Workspace
 from schemas import GeometryRow
 
@@ -35,16 +36,25 @@ class GeometryConfig(Section):
     use_dataset_intrinsics: bool = Field(True, description="use the dataset's K when it has one")
     use_dataset_gravity: bool = Field(True, description="use the dataset's gravity when it has one")
     estimate_gravity: bool = Field(True, description="fit the floor plane when the dataset gives no gravity")
-    gravity_max_angle_deg: float = Field(30.0, description="floor normals within this angle of the camera's down")
-    gravity_distance_m: float = Field(0.03, description="RANSAC inlier distance to the floor plane")
-    gravity_iterations: int = Field(256, description="RANSAC hypotheses for the floor plane")
-    min_floor_inliers: int = Field(300, description="fewer floor inliers than this: assume an upright camera")
-    gravity_stride: int = Field(4, description="pixel stride of the point cloud used for the floor fit")
+    gravity_max_angle_deg: float = Field(
+        30.0, gt=0.0, le=90.0, description="floor normals within this angle of the camera's down"
+    )
+    gravity_distance_m: float = Field(0.03, gt=0.0, description="RANSAC inlier distance to the floor plane")
+    gravity_iterations: int = Field(
+        256, ge=1, le=100_000, description="RANSAC hypotheses for the floor plane"
+    )
+    min_floor_inliers: int = Field(300, ge=0, description="fewer floor inliers than this: assume an upright camera")
+    gravity_stride: int = Field(4, ge=1, description="pixel stride of the point cloud used for the floor fit")
     floor_max_below_share: float | None = Field(
         0.02, ge=0.0, le=1.0,
         description="(ours) the floor is the lowest large surface: a plane with more than this share of the low points "
         "under it is refused (a bed or table top filling the view); none: the plane with most inliers",
     )
+
+    @field_validator("depth_backend")
+    @classmethod
+    def _registered(cls, name: str) -> str:
+        return check_backend_name("depth", name)
 
 
 FACTS = ("K_px", "gravity_cam", "depth_path", "depth_scale")

@@ -6,9 +6,13 @@ Every value is ours (the WildDet3D-Data paper gives none for this generator), tu
 
 from __future__ import annotations
 
-from pydantic import Field
+from typing import Annotated
 
-from datagen.config import Section
+from pydantic import Field, model_validator
+
+from datagen.config import Section, check_budget
+
+PLACEMENT_BUDGET = 40
 
 
 class PriorFitConfig(Section):
@@ -26,22 +30,30 @@ class PriorFitConfig(Section):
     window_expand: float = Field(
         1.0, ge=0.0, description="free-space window: the 2D box grown by this share of its width / height per side"
     )
-    yaw_steps: int = Field(90, ge=4, description="yaw grid over [0, 90 deg) for the footprint rectangle fit")
-    n_yaws: int = Field(3, ge=1, description="distinct yaw modes of the rectangle fit whose placements are scored")
-    yaw_min_sep_deg: float = Field(12.0, ge=0.0, description="yaw modes are at least this far apart (deg, mod 90)")
-    yaw_refine_deg: float = Field(1.5, ge=0.0, description="half-width (deg) of the fine yaw search around a mode")
+    yaw_steps: int = Field(90, ge=4, le=3600, description="yaw grid over [0, 90 deg) for the footprint rectangle fit")
+    n_yaws: int = Field(
+        3, ge=1, le=12, description="distinct yaw modes of the rectangle fit whose placements are scored"
+    )
+    yaw_min_sep_deg: float = Field(
+        12.0, ge=0.0, le=90.0, description="yaw modes are at least this far apart (deg, mod 90)"
+    )
+    yaw_refine_deg: float = Field(
+        1.5, ge=0.0, le=45.0, description="half-width (deg) of the fine yaw search around a mode"
+    )
     inlier_m: float = Field(0.03, gt=0.0, description="point-to-face tolerance (m) of the rectangle fit and the rays")
     inlier_rel: float = Field(0.01, ge=0.0, description="plus this share of the object's distance to the camera")
     extent_quantile: float = Field(
         0.02, ge=0.0, lt=0.5, description="visible extents are taken between this quantile and 1 - it"
     )
-    size_factors: list[float] = Field(
-        [0.7, 1.0, 1.4], min_length=1,
+    size_factors: list[Annotated[float, Field(gt=0.0)]] = Field(
+        [0.7, 1.0, 1.4], min_length=1, max_length=10,
         description="target sizes tried per axis: each prior axis's geometric-mean size times these factors",
     )
     n_offsets: int = Field(
-        5, ge=1, description="placements of an extended axis between 'all extension on one side' and 'all on the "
-        "other' (both ends of the visible interval stay inside the box)",
+        5, ge=1, le=15,
+        description="placements of an extended axis between 'all extension on one side' and 'all on the "
+        "other' (both ends of the visible interval stay inside the box); len(size_factors) x this is at most "
+        f"{PLACEMENT_BUDGET} (placements grow as its cube)",
     )
     extend_min_rel: float = Field(
         0.05, ge=0.0, description="a target size extends an axis only when it exceeds the visible extent by this share"
@@ -76,4 +88,15 @@ class PriorFitConfig(Section):
     )
     cover_tol_px: float = Field(1.5, ge=0.0, description="projection-to-2D-box gaps below this (px) do not count")
     min_dim_m: float = Field(0.02, gt=0.0, description="smallest box dimension (m)")
-    chunk: int = Field(2_000_000, gt=0, description="placement x ray pairs scored per numpy block (memory bound)")
+    chunk: int = Field(
+        2_000_000, gt=0, le=100_000_000, description="placement x ray pairs scored per numpy block (memory bound)"
+    )
+
+    @model_validator(mode="after")
+    def _placements_fit(self) -> PriorFitConfig:
+        # Each axis gets 1 + (3 sizes per factor) x n_offsets intervals and placements are their
+        # product over 3 axes: 15 (the default) gives at most 46^3 per yaw, 40 gives 121^3 = 1.8M.
+        check_budget(("size_factors", "n_offsets"), "len(size_factors) x n_offsets",
+                     len(self.size_factors) * self.n_offsets, PLACEMENT_BUDGET,
+                     "placements per yaw grow as its cube")
+        return self

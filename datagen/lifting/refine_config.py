@@ -9,9 +9,13 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import ConfigDict, Field
+from pydantic import ConfigDict, Field, model_validator
 
-from datagen.config import Section
+from datagen.config import Section, check_budget
+
+# The coarse grid's 3D terms are (steps^3, points) arrays: 25^3 centres x 256 points is 32 MB each.
+GRID_STEPS_MAX = 25
+GRID_BUDGET = 25**3 * 256
 
 
 class TranslateConfig(Section):
@@ -43,30 +47,36 @@ class TranslateConfig(Section):
         description="(ours) scale tau of the robust penalty e^2/(e^2+tau^2), as a share of the box half-diagonal",
     )
     max_loss_points: int = Field(
-        256, ge=1, description="(ours) points used by L_tight, an evenly strided subset when there are more"
+        256, ge=1, le=4096, description="(ours) points used by L_tight, an evenly strided subset when there are more"
     )
     max_loss_anchors: int = Field(
-        256, ge=1, description="(ours) anchors used by L_in, an evenly strided subset when there are more"
+        256, ge=1, le=4096, description="(ours) anchors used by L_in, an evenly strided subset when there are more"
     )
     clip_to_image: bool = Field(
         True, description="(ours) compare the 2D box with the projected box clipped to the image"
     )
 
     # --- coarse grid and L-BFGS-B
-    grid_steps: int = Field(5, ge=1, description="grid points per box axis (5^3 = 125 centres)")
+    grid_steps: int = Field(
+        5, ge=1, le=GRID_STEPS_MAX,
+        description="grid points per box axis (5^3 = 125 centres); its loss arrays hold steps^3 x "
+        f"max(max_loss_points, max_loss_anchors) values, at most {GRID_BUDGET:,}",
+    )
     grid_scale: float = Field(
         1.0, ge=0.0, description="grid window: +-grid_scale * extent / 2 about the start along each box axis"
     )
-    max_iter: int = Field(100, ge=0, description="L-BFGS-B iteration limit; 0 keeps the best grid point")
+    max_iter: int = Field(100, ge=0, le=10_000, description="L-BFGS-B iteration limit; 0 keeps the best grid point")
     ftol: float = Field(1e-6, gt=0.0, description="L-BFGS-B relative loss-change tolerance")
     xtol_rel: float = Field(
         1e-3, ge=0.0, description="(ours) stop L-BFGS-B after 2 iterations moving < this share of each half-extent"
     )
     max_line_search: int = Field(
-        5, ge=1, description="(ours) L-BFGS-B line-search steps per iteration; IoU kinks make long searches futile"
+        5, ge=1, le=100,
+        description="(ours) L-BFGS-B line-search steps per iteration; IoU kinks make long searches futile"
     )
     fd_step_rel: float = Field(
-        1e-3, gt=0.0, description="(ours) central-difference step of the gradient, as a share of each half-extent"
+        1e-3, gt=0.0, le=1.0,
+        description="(ours) central-difference step of the gradient, as a share of each half-extent"
     )
 
     min_improvement: float = Field(
@@ -87,7 +97,7 @@ class TranslateConfig(Section):
         0.7, ge=0.0, le=1.0, description="weight of the height ratio in the size ratio (width gets 1 - this)"
     )
     height_scale_iters: int = Field(
-        3, ge=1, description="(ours) fixed-point passes of height scaling (perspective makes one pass inexact)"
+        3, ge=1, le=100, description="(ours) fixed-point passes of height scaling (perspective makes one pass inexact)"
     )
 
     # --- percentile depth scaling
@@ -105,6 +115,14 @@ class TranslateConfig(Section):
     )
     near_m: float = Field(0.05, gt=0.0, description="near plane (m) for projecting boxes")
 
+    @model_validator(mode="after")
+    def _grid_fits(self) -> TranslateConfig:
+        check_budget(("grid_steps", "max_loss_points", "max_loss_anchors"),
+                     "grid_steps^3 x max(max_loss_points, max_loss_anchors)",
+                     self.grid_steps ** 3 * max(self.max_loss_points, self.max_loss_anchors), GRID_BUDGET,
+                     "the grid's loss arrays would not fit in memory")
+        return self
+
 
 class RotateConfig(Section):
     """Gravity alignment, then a yaw search about gravity kept only when it lowers the loss."""
@@ -116,9 +134,13 @@ class RotateConfig(Section):
     )
     yaw_refine: bool = Field(True, description="search yaw offsets about gravity after the alignment")
     yaw_range_deg: float = Field(15.0, ge=0.0, le=90.0, description="(ours) yaw offsets searched: +-this, degrees")
-    yaw_step_deg: float = Field(2.5, gt=0.0, description="(ours) step of the coarse yaw grid, degrees")
+    yaw_step_deg: float = Field(
+        2.5, ge=0.05, le=90.0, description="(ours) step of the coarse yaw grid, degrees (at least 0.05: at most "
+        "3,601 offsets)",
+    )
     yaw_fine_steps: int = Field(
-        5, ge=0, description="(ours) offsets of a second grid spanning +-one coarse step around the best; 0 = none"
+        5, ge=0, le=100,
+        description="(ours) offsets of a second grid spanning +-one coarse step around the best; 0 = none"
     )
     min_improvement: float = Field(
         0.06,
@@ -130,5 +152,6 @@ class RotateConfig(Section):
         "lbfgs", description="(ours) re-optimise the centre (L-BFGS-B, no grid) at the chosen yaw"
     )
     retranslate_max_iter: int = Field(
-        20, ge=0, description="(ours) L-BFGS-B iterations of that re-optimisation (5 left a 9 cm error in tests)"
+        20, ge=0, le=10_000,
+        description="(ours) L-BFGS-B iterations of that re-optimisation (5 left a 9 cm error in tests)"
     )

@@ -8,9 +8,9 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import ConfigDict, Field
+from pydantic import ConfigDict, Field, model_validator
 
-from datagen.config import Section
+from datagen.config import EnvVarName, HttpUrlOrEmpty, Section, check_order
 
 EndpointKind = Literal["llm", "vlm"]
 
@@ -21,12 +21,18 @@ class LLMEndpointConfig(Section):
 
     model_config = ConfigDict(extra="forbid", validate_assignment=True)
 
-    base_url: str = Field(
+    @model_validator(mode="after")
+    def _ordered(self) -> LLMEndpointConfig:
+        check_order(self, "backoff_base_s", "backoff_max_s")
+        return self
+
+    base_url: HttpUrlOrEmpty = Field(
         "http://127.0.0.1:8000/v1",
-        description="OpenAI-compatible API root; requests go to {base_url}/chat/completions",
+        description="OpenAI-compatible API root, http(s)://host[:port][/path]; requests go to "
+        "{base_url}/chat/completions; empty = not configured",
     )
-    model: str = Field("gpt-4.1-mini", description="model name sent in every request")
-    api_key_env: str = Field(
+    model: str = Field("gpt-4.1-mini", min_length=1, description="model name sent in every request")
+    api_key_env: EnvVarName = Field(
         "OPENAI_API_KEY",
         description="name of the environment variable holding the API key; unset -> no Authorization header",
     )
@@ -34,15 +40,15 @@ class LLMEndpointConfig(Section):
     max_tokens: int = Field(
         2048, ge=0, description="max completion tokens per reply; 0 = do not send (server default)"
     )
-    timeout_s: float = Field(60.0, gt=0.0, description="per-request timeout in seconds (connect/read/write)")
-    max_retries: int = Field(5, ge=0, description="retries on HTTP 429, 5xx, timeouts and connection errors")
+    timeout_s: float = Field(60.0, gt=0.0, le=3600.0, description="per-request timeout in seconds (connect/read/write)")
+    max_retries: int = Field(5, ge=0, le=100, description="retries on HTTP 429, 5xx, timeouts and connection errors")
     backoff_base_s: float = Field(
         0.5, ge=0.0, description="exponential backoff base in seconds (full jitter: U(0, base*2^n))"
     )
     backoff_max_s: float = Field(
-        30.0, ge=0.0, description="cap on one backoff sleep, also caps a server's Retry-After"
+        30.0, ge=0.0, le=3600.0, description="cap on one backoff sleep, also caps a server's Retry-After"
     )
-    max_concurrency: int = Field(8, ge=1, description="max requests in flight at once")
+    max_concurrency: int = Field(8, ge=1, le=1024, description="max requests in flight at once")
     requests_per_minute: float = Field(
         600.0, ge=0.0, description="request-rate limit (token bucket); 0 = unlimited"
     )

@@ -9,9 +9,9 @@ from __future__ import annotations
 
 from functools import cache
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
-from pydantic import BaseModel, Field, create_model
+from pydantic import AfterValidator, BaseModel, Field, create_model
 
 from datagen.models.base import KINDS, Backend, BackendStatus, CandidateGenerator, NoSettings
 from datagen.plugins import backend_entry_points
@@ -64,6 +64,28 @@ def get_backend(kind: str, name: str) -> type[Backend]:
 
 def generators() -> dict[str, type[CandidateGenerator]]:
     return backends("generator")  # type: ignore[return-value]
+
+
+def check_generator_names(names: list[str]) -> list[str]:
+    """A config list of generator names: each registered, none twice."""
+    known = generators()
+    unknown = [n for n in names if n not in known]
+    if unknown:
+        raise ValueError(f"unknown generators {unknown}; registered: {sorted(known)}")
+    if len(set(names)) != len(names):
+        raise ValueError(f"generators listed twice: {names}")
+    return names
+
+
+GeneratorNames = Annotated[list[str], AfterValidator(check_generator_names)]
+
+
+def check_backend_name(kind: str, name: str) -> str:
+    """A config key naming a backend of ``kind``: registered (it may still be not implemented or lack a model)."""
+    found = backends(kind)
+    if name not in found:
+        raise ValueError(f"unknown {kind} backend {name!r}; registered: {', '.join(found) or '(none)'}")
+    return name
 
 
 def evaluation_only_generators() -> frozenset[str]:

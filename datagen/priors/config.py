@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, field_validator
 
 from datagen.config import Section, register_section
 from datagen.models.llm_config import LLMEndpointConfig, vlm_defaults
@@ -53,11 +53,20 @@ class PriorsConfig(Section):
     )
     builtin: bool = Field(True, description="use the packaged builtin priors for categories with no user/LLM prior")
     builtin_file: str = Field("", description="builtin priors JSON replacing the packaged one (empty = packaged)")
-    prompt_version: str = Field(PROMPT_VERSION, description="label stored with each LLM prior; bump to re-estimate all")
-    system_prompt: str = Field(SYSTEM_PROMPT, description="system message of every size-prior request")
+    prompt_version: str = Field(
+        PROMPT_VERSION, min_length=1, description="label stored with each LLM prior; bump to re-estimate all"
+    )
+    system_prompt: str = Field(SYSTEM_PROMPT, min_length=1, description="system message of every size-prior request")
     user_prompt: str = Field(USER_PROMPT, description="user message; {name} and {synonyms} are filled per category")
     temperature: float = Field(0.0, ge=0.0, le=2.0, description="sampling temperature of size-prior requests")
     offline: bool = Field(False, description="priors stage with backend llm: answer only from the LLM cache")
+
+    @field_validator("user_prompt")
+    @classmethod
+    def _names_the_category(cls, text: str) -> str:
+        if "{name}" not in text:
+            raise ValueError("must contain {name} (else every category gets the same question)")
+        return text
 
 
 class LLMSection(LLMEndpointConfig):
