@@ -25,7 +25,7 @@ import tomlkit
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError
 from pydantic_core import PydanticCustomError
 
-from datagen.plugins import load_plugins
+from datagen.plugins import installed_stage_modules, load_plugins
 
 SECTIONS: dict[str, type[BaseModel]] = {}
 CONFIG_FILE = "datagen.toml"
@@ -368,8 +368,8 @@ class Config:
         unknown = sorted(k for k in data if k not in SECTIONS)
         if unknown:
             raise ConfigError("\n".join(
-                f"{origins.label([(k,)])}: unknown section [{k}]; known sections: {', '.join(sorted(SECTIONS))}"
-                for k in unknown))
+                f"{origins.label([(k,)])}: unknown section [{k}]; known sections: {', '.join(sorted(SECTIONS))} "
+                "(a plugin's section needs its module in workspace.plugins)" for k in unknown))
         sections, lines = {}, []
         for name, model in SECTIONS.items():
             lines += _unknown_keys_of_plain_models(model, data.get(name, {}), (name,), origins)
@@ -551,12 +551,22 @@ def _render_model(model: BaseModel, table) -> None:
         table.add(key, sub)
 
 
-def render_toml(config: Config) -> str:
-    """Every section with its values and one comment per key (the field's description)."""
+def sections_of_a_fresh_process(plugins: list[str]) -> list[str]:
+    """The registered sections that a new process opening a workspace with these ``plugins`` registers
+    too: the engine's, the installed stages' and the plugins' (by top-level package). A section
+    registered by other code of this process (a notebook, a test module) is not among them."""
+    tops = {"datagen"} | {m.split(".")[0] for m in (*installed_stage_modules(), *plugins)}
+    return [n for n, m in SECTIONS.items() if m.__module__.split(".")[0] in tops]
+
+
+def render_toml(config: Config, sections: list[str] | None = None) -> str:
+    """Every section (or those named) with its values and one comment per key (the field's description)."""
     doc = tomlkit.document()
     doc.add(tomlkit.comment("datagen workspace configuration. Every key is documented; edit and rerun."))
     doc.add(tomlkit.comment("Override one run with: datagen run --set section.key=value"))
     for name, model in config.sections.items():
+        if sections is not None and name not in sections:
+            continue
         table = tomlkit.table()
         doc_line = (type(model).__doc__ or "").strip().splitlines()
         if doc_line:

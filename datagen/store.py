@@ -25,7 +25,15 @@ import duckdb
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from datagen.config import CONFIG_FILE, Config, ConfigError, config_changes, load_config, render_toml
+from datagen.config import (
+    CONFIG_FILE,
+    Config,
+    ConfigError,
+    config_changes,
+    load_config,
+    render_toml,
+    sections_of_a_fresh_process,
+)
 from datagen.plugins import load_plugins
 from datagen.sqltext import sql_str
 from datagen.views import VIEWS, views_in_order
@@ -82,7 +90,10 @@ class Workspace:
         cfg_path = ws.root / CONFIG_FILE
         if not cfg_path.exists():
             cfg = load_config(ws.root, overrides)
-            _atomic_write_text(cfg_path, render_toml(cfg), ws.tmp_dir)
+            # Only sections a new process knows: one registered by this process alone would make the file
+            # unreadable to the next command (unknown section).
+            text = render_toml(cfg, sections_of_a_fresh_process(cfg.workspace.plugins))
+            _atomic_write_text(cfg_path, text, ws.tmp_dir)
         elif overrides:
             # The file is kept; a --set that would change it is refused rather than dropped (it would
             # otherwise look applied: a shard size given here would silently not be the workspace's).

@@ -11,12 +11,14 @@ from __future__ import annotations
 import hashlib
 import json
 import re
+import subprocess
+import sys
 from pathlib import Path
 from types import UnionType
 from typing import Union, get_args, get_origin
 
 import pytest
-from pydantic import BaseModel
+from pydantic import BaseModel, Field
 from typer.testing import CliRunner
 
 from datagen.cli import app
@@ -313,3 +315,23 @@ def _keys(d: dict, prefix: str = "") -> list[str]:
         if isinstance(v, dict):
             out += _keys(v, prefix + k + ".")
     return out
+
+
+class NotebookStageConfig(Section):
+    """A section registered by code that a new process does not import (a notebook, a test module)."""
+
+    gain: float = Field(1.0, gt=0.0, description="a setting")
+
+
+def test_init_writes_only_sections_a_new_process_knows(tmp_path, monkeypatch):
+    monkeypatch.setitem(SECTIONS, "notebook_stage", NotebookStageConfig)
+    ws = Workspace.init(tmp_path / "ws")
+    text = (ws.root / CONFIG_FILE).read_text()
+    assert "[notebook_stage]" not in text and "[translate]" in text
+    assert ws.config(["notebook_stage.gain=2"])["notebook_stage"].gain == 2.0  # known in this process
+    # A new process (a spawned worker, the next command) reads the file: no unknown section.
+    out = subprocess.run([sys.executable, "-c", "import sys; from datagen.store import Workspace; "
+                          "print(Workspace.open(sys.argv[1]).config().section_hash('translate'))", ws.root],
+                         capture_output=True, text=True, cwd=Path(__file__).resolve().parents[1])
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == ws.config().section_hash("translate")

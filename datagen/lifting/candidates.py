@@ -35,7 +35,10 @@ class CandidatesSection(Section):
     @field_validator("generators")
     @classmethod
     def _known(cls, names: list[str]) -> list[str]:
-        return check_generator_names(names)
+        check_generator_names(names)
+        if len(set(names)) != len(names):
+            raise ValueError(f"generators listed twice: {names}")
+        return names
 
 
 def candidates_config_model() -> type[BaseModel]:

@@ -67,13 +67,12 @@ def generators() -> dict[str, type[CandidateGenerator]]:
 
 
 def check_generator_names(names: list[str]) -> list[str]:
-    """A config list of generator names: each registered, none twice."""
+    """A config list of generator names: each registered (a name listed twice is harmless in a priority
+    or a set; ``candidates.generators``, where it would run twice, refuses it itself)."""
     known = generators()
     unknown = [n for n in names if n not in known]
     if unknown:
         raise ValueError(f"unknown generators {unknown}; registered: {sorted(known)}")
-    if len(set(names)) != len(names):
-        raise ValueError(f"generators listed twice: {names}")
     return names
 
 
