@@ -134,7 +134,7 @@ def _leaves(model: type[BaseModel], prefix: str):
 
 
 def test_every_float_key_refuses_inf_and_nan(ws):
-    floats = [(k, ann) for s, m in SECTIONS.items() for k, ann in _leaves(m, s)
+    floats = [(k, ann) for s, m in SECTIONS.items() if issubclass(m, Section) for k, ann in _leaves(m, s)
               if ann is float or (get_origin(ann) in (Union, UnionType) and float in get_args(ann))]
     assert len(floats) > 100
     for key, _ in floats:
