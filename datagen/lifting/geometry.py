@@ -79,14 +79,16 @@ class GeometryConfig(Section):
                                              "confidence counts as none")
     gravity_min_confidence: float = Field(0.2, ge=0, le=1, description="a gravity answer below this confidence "
                                           "counts as none")
-    gravity_agree_deg: float = Field(5.0, gt=0, description="floor and vanishing within this angle: their "
+    gravity_agree_deg: float = Field(5.0, gt=0, le=180, description="floor and vanishing within this angle: their "
                                      "confidence-weighted mean, else the more confident one")
     batch_size: int = Field(8, gt=0, description="images per batched backend call (a GPU depth model's batch)")
-    gravity_max_angle_deg: float = Field(30.0, description="floor normals within this angle of the camera's down")
-    gravity_distance_m: float = Field(0.03, description="RANSAC inlier distance to the floor plane")
-    gravity_iterations: int = Field(256, description="RANSAC hypotheses for the floor plane")
-    min_floor_inliers: int = Field(300, description="fewer floor inliers than this: no floor plane")
-    gravity_stride: int = Field(4, description="pixel stride of the point cloud used for the floor fit")
+    gravity_max_angle_deg: float = Field(
+        30.0, gt=0.0, le=90.0, description="floor normals within this angle of the camera's down"
+    )
+    gravity_distance_m: float = Field(0.03, gt=0.0, description="RANSAC inlier distance to the floor plane")
+    gravity_iterations: int = Field(256, ge=1, le=100_000, description="RANSAC hypotheses for the floor plane")
+    min_floor_inliers: int = Field(300, ge=0, description="fewer floor inliers than this: no floor plane")
+    gravity_stride: int = Field(4, ge=1, description="pixel stride of the point cloud used for the floor fit")
     floor_max_below_share: float | None = Field(
         0.02, ge=0.0, le=1.0,
         description="(ours) the floor is the lowest large surface: a plane with more than this share of the low points "
@@ -136,16 +138,17 @@ class GeometryConfig(Section):
 
 
 def _check_names(kind: str, names: list[str], key: str) -> None:
-    from datagen.models.registry import backends
+    from datagen.models.registry import check_backend_name
 
     if not names:
         raise ValueError(f"{key}: name at least one {kind} backend")
     if len(set(names)) != len(names):
         raise ValueError(f"{key}: {names} names a backend twice")
-    known = backends(kind)
     for n in names:
-        if n not in known:
-            raise ValueError(f"{key}: unknown {kind} backend {n!r}; known: {', '.join(known)}")
+        try:
+            check_backend_name(kind, n)
+        except ValueError as e:
+            raise ValueError(f"{key}: {e}") from None
 
 
 FACTS = ("K_px", "gravity_cam", "depth_path", "depth_scale")
