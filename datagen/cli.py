@@ -136,15 +136,25 @@ def config_show(workspace: WorkspaceOpt = None, set_: SetOpt = None, as_json: Js
 
 @app.command()
 def sql(query: str, workspace: WorkspaceOpt = None, as_json: JsonOpt = False) -> None:
-    """Run a SQL query over the workspace's tables and views.
+    """Run a read-only SQL query over the workspace's tables and views (files: only under the workspace).
+
+    Statements that could write (COPY, ATTACH, CREATE, INSERT, SET, INSTALL, ...) are refused with exit 2;
+    `duckdb ws/catalog.duckdb` is the tool for writing.
 
     Example: datagen sql -w ws "SELECT source, count(*) FROM annotations GROUP BY source" --json
     """
     import duckdb
 
+    from datagen.sql_readonly import RefusedStatement, read_only_query
+
     ws = _open(workspace)
     try:
-        result = ws.query(query)
+        result = read_only_query(ws, query)
+    except RefusedStatement as e:
+        _fail(str(e))
+    except duckdb.PermissionException as e:
+        _fail(f"query failed: {e} (`datagen sql` reads files under the workspace {ws.root} only, by absolute "
+              "path, and installs no extensions)")
     except duckdb.Error as e:
         _fail(f"query failed: {e}")
     rows = result.to_pylist()
