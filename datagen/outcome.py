@@ -42,10 +42,14 @@ FIX_HINTS: dict[str, str] = {
     ),
     "missing_image_file": (
         "--images must be the folder the file's `file_name` (COCO) / `file_path` (Omni3D) entries are relative "
-        "to; compare the path in the message with where the images are, then ingest again"
+        "to; compare the path in the message with where the images are (and that they are readable), then ingest "
+        "again"
+    ),
+    "image_path_outside_root": (
+        "the file's image names must be relative paths inside --images (no absolute paths, no `..` out of it); "
+        "pass the folder that holds them all as --images"
     ),
     "image_skipped": "the annotation's image was skipped: fix that image's error (listed with it) and ingest again",
-    "unreadable_image": "the image file exists but cannot be read: check its permissions",
     "undecodable_image": "the image file is not a readable image (truncated download?); replace it and ingest again",
     "unknown_image": "annotations name image ids the file does not list: the file is incomplete or the wrong one",
     "unknown_category": "annotations name category ids the file does not list: the file is incomplete or the wrong one",

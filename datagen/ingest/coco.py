@@ -6,7 +6,6 @@ and the annotations need both). Memory is bounded by one flush of rows, whatever
 
 from __future__ import annotations
 
-import os
 import posixpath
 from pathlib import Path
 from typing import Any
@@ -15,7 +14,7 @@ from urllib.parse import urlparse
 from datagen.config import Config
 from datagen.console import bytes_progress
 from datagen.ingest.categories import Vocabulary, category_rows
-from datagen.ingest.images import VERIFY_MODES, ImageRecord, check_image_file
+from datagen.ingest.images import VERIFY_MODES, ImageRecord, check_image_file, outside_root, path_in_root
 from datagen.ingest.jsonstream import JsonStream
 from datagen.ingest.pipeline import (
     AnnotationFormat,
@@ -59,7 +58,7 @@ def _coco_images(
             parts = urlparse(url).path.rsplit("/", 2)
             file_name = parts[-1]
             if len(parts) >= 2:
-                alt = os.path.join(root, parts[-2], parts[-1])
+                alt = path_in_root(root, posixpath.join(parts[-2], parts[-1]))
         if sid is None or not isinstance(file_name, str) or not file_name or not (_is_int(w) and _is_int(h)):
             counts["malformed"] += 1
             label = sid if sid is not None else f"[{i}]"
@@ -70,17 +69,19 @@ def _coco_images(
                 f"got keys {sorted(rec)}",
             )
             continue
-        yield ImageRecord(
+        path = path_in_root(root, file_name)
+        image = ImageRecord(
             idx=i,
             source_image_id=str(sid),
             file_name=file_name,
-            file_path=os.path.join(root, posixpath.normpath(file_name)),
+            file_path=path or "",
             width=w,
             height=h,
             not_exhaustive_category_ids=map_category_ids(rec.get("not_exhaustive_category_ids"), catmap),
             neg_category_ids=map_category_ids(rec.get("neg_category_ids"), catmap),
             alt_path=alt,
         )
+        yield image if path is not None else outside_root(image, "file_name", root)
 
 
 def _coco_box(rec: dict) -> tuple[Any, str | None, bool]:

@@ -7,6 +7,7 @@ measurement"; sparse maps (LiDAR) are valid as long as some pixel is measured.
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import cv2
@@ -26,9 +27,11 @@ class DepthError(ValueError):
 
 def find_depth(depth_dir: Path, file_path: str) -> Path | None:
     """The depth file of an image: same relative path with a depth suffix, else same stem at the
-    top of ``depth_dir`` (datasets ship both layouts; the relative form avoids stem clashes)."""
-    rel = Path(file_path)
-    for base in (depth_dir / rel.parent, depth_dir):
+    top of ``depth_dir`` (datasets ship both layouts; the relative form avoids stem clashes). A name
+    whose ``..`` lead out of ``depth_dir`` (or an absolute one) is looked up by stem at the top only."""
+    rel = Path(os.path.normpath(file_path))
+    inside = not rel.is_absolute() and rel.parts[:1] != ("..",)
+    for base in (depth_dir / rel.parent, depth_dir) if inside else (depth_dir,):
         for suffix in DEPTH_SUFFIXES:
             p = base / (rel.stem + suffix)
             if p.is_file():

@@ -24,6 +24,29 @@ TAG_FOCAL_35MM = 0xA405
 Image.MAX_IMAGE_PIXELS = None
 
 
+def path_in_root(root: str, name: str) -> str | None:
+    """``root``/``name`` normalised, or None when ``name`` is absolute or its ``..`` lead out of ``root``.
+
+    The check is on the text of the name, the part an annotation file controls: symlinks inside
+    ``root`` are followed (a dataset folder may link its images from another disk), a name from the file
+    cannot leave the folder given as --images.
+    """
+    if not name or os.path.isabs(name):
+        return None
+    root = os.path.normpath(root)
+    path = os.path.normpath(os.path.join(root, name))
+    return path if path.startswith(root.rstrip(os.sep) + os.sep) else None
+
+
+def outside_root(rec: ImageRecord, field: str, root: str) -> ImageRecord:
+    """Fail ``rec`` whose ``field`` (file_name / file_path) names a file outside the images folder ``root``."""
+    return rec.fail(
+        "image_path_outside_root",
+        f"image {rec.source_image_id}: {field} {rec.file_name!r} is absolute or leads out of the images folder "
+        f"{root} (--images); skipped",
+    )
+
+
 def file_key(path: str) -> str:
     """blake2b of (file size, first 64 KiB, last 64 KiB): cheap to compute, stable across copies."""
     with open(path, "rb") as f:
@@ -80,20 +103,22 @@ class ImageRecord:
 
 
 def check_image_file(rec: ImageRecord, verify: str) -> ImageRecord:
-    """Fill ``file_key`` and ``exif_focal_px``, or mark the record failed (missing, undecodable,
-    or of another size than the annotation file says). ``verify``: full | header | none.
+    """Fill ``file_key`` and ``exif_focal_px``, or mark the record failed (missing or unreadable, one
+    kind for both; undecodable; of another size than the annotation file says). ``verify``: full | header | none.
 
     ``alt_path`` is tried when ``file_path`` does not exist (LVIS lists images by their COCO URL,
     whose folder, train2017/ or val2017/, may be under ``images_dir``)."""
+    if rec.error_kind:  # failed when the record was read (a path outside --images, a bad K)
+        return rec
     what = f"image {rec.source_image_id} ({rec.file_name})"
     if rec.alt_path and not os.path.exists(rec.file_path) and os.path.exists(rec.alt_path):
         rec.file_path = rec.alt_path
     try:
         rec.file_key = file_key(rec.file_path)
-    except FileNotFoundError:
-        return rec.fail("missing_image_file", f"{what}: file not found at {rec.file_path}")
-    except OSError as e:
-        return rec.fail("unreadable_image", f"{what}: cannot read {rec.file_path}: {e}")
+    except (OSError, ValueError):
+        # One message for a missing and an unreadable file, so an annotation file cannot probe which
+        # paths exist; ValueError: a name the OS refuses (an embedded NUL byte).
+        return rec.fail("missing_image_file", f"{what}: file not found or not readable at {rec.file_path}")
     if verify == "none":
         return rec
     try:

@@ -5,8 +5,6 @@ annotations with ground-truth 3D boxes, and optional sensor depth maps found by 
 from __future__ import annotations
 
 import math
-import os
-import posixpath
 from pathlib import Path
 from typing import Any
 
@@ -15,7 +13,7 @@ from datagen.console import bytes_progress
 from datagen.ingest.categories import Vocabulary, category_rows
 from datagen.ingest.coco import _check_args, _is_int, check_images_seen, make_report
 from datagen.ingest.depth_files import DepthError, check_depth, depth_scale_of, find_depth
-from datagen.ingest.images import ImageRecord, check_image_file
+from datagen.ingest.images import ImageRecord, check_image_file, outside_root, path_in_root
 from datagen.ingest.jsonstream import JsonStream
 from datagen.ingest.pipeline import (
     AnnotationFormat,
@@ -90,17 +88,19 @@ def _omni_images(stream: JsonStream, txn: Transaction, images_dir: Path, counts:
             yield bad.fail(kind, f"image {sid} ({rel}): {k_err or g_err}; skipped")
             continue
         scene = rec.get("scene")
-        yield ImageRecord(
+        path = path_in_root(root, rel)
+        image = ImageRecord(
             idx=i,
             source_image_id=str(sid),
             file_name=rel,
-            file_path=os.path.join(root, posixpath.normpath(rel)),
+            file_path=path or "",
             width=w,
             height=h,
             K_px=K,
             gravity_cam=g,
             scene=scene if isinstance(scene, str) else None,
         )
+        yield image if path is not None else outside_root(image, "file_path", root)
 
 
 def _make_check(verify: str, depth_dir: Path | None, depth_scale: float):
