@@ -367,6 +367,8 @@ def _ingest_summary(report, as_json: bool) -> None:
         "annotations_added": report.annotations_added, "annotations_linked": report.annotations_linked,
         "rows_skipped": report.rows_skipped, "seconds": round(report.seconds, 2),
     }
+    for w in report.warnings:
+        err_console.print(f"[yellow]warning:[/yellow] {escape(w)}", highlight=False)
     if as_json:
         print(json.dumps(d))
         return

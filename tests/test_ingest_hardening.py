@@ -1,14 +1,9 @@
-"""Hostile and implausible input at ingest (issue 12.3, 12.6): image names confined to --images, one
-message for a missing or unreadable image, NaN/Infinity in one box as a per-row error, duplicate
-category names warned about, implausible depth values treated as no measurement."""
+"""Image paths from an annotation file (issue 12.3): confined to --images, and one message for a missing
+or an unreadable image."""
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
-
-import numpy as np
-import pytest
 
 from datagen.ingest import ingest_coco, ingest_omni3d
 from datagen.store import Workspace

@@ -7,7 +7,10 @@ Over every final candidate at once (numpy over the whole table):
 - ``projection_ratio``: projected-box width and height (clipped to the image, like the 2D box)
   each divided by the 2D box's; fails when either is outside [0.5, 1.5];
 - ``small_object``: the annotation's 2D box covers < 0.5% of the image (flagged; the paper filters
-  these first and re-admits some later).
+  these first and re-admits some later);
+- ``sanity`` (ours): a box dimension that no object has, above ``sanity_max_size_m`` (1 km) or below
+  ``sanity_min_size_m`` (0.1 mm), or not finite: a lifting failure (a corrupt depth value) that the
+  ratio rules need not catch, since an absurd box far away projects like a plausible near one.
 Each filter writes one ``filter_results`` row per candidate with the measured value, the bound and
 a reason, so thresholds can be re-tuned in SQL. Nothing is deleted; ``annotation_status`` derives
 ignore3D.
@@ -36,9 +39,15 @@ class RulesConfig(Section):
     projection_ratio_min: float = Field(0.5, description="projected/2D width and height ratio lower bound")
     projection_ratio_max: float = Field(1.5, description="projected/2D width and height ratio upper bound")
     small_object_area: float = Field(0.005, description="2D box area / image area below this: small_object")
+    sanity_max_size_m: float = Field(
+        1000.0, gt=0, description="(ours) sanity: fail a box with a dimension above this (m); no object is this large"
+    )
+    sanity_min_size_m: float = Field(
+        1e-4, ge=0, description="(ours) sanity: fail a box with a dimension below this (m) or one that is not finite"
+    )
 
 
-RULES = ("edge_contact", "occlusion", "projection_ratio", "small_object")
+RULES = ("edge_contact", "occlusion", "projection_ratio", "small_object", "sanity")
 
 RULES_SQL = """
 SELECT c.candidate_id, c.annotation_id, c.image_id, c.generator, c.occlusion_ratio,
@@ -112,6 +121,13 @@ def evaluate_rules(t: pa.Table, cfg: RulesConfig) -> dict[str, np.ndarray]:
         "projected box size disagrees with the 2D box")
     add("small_object", everyone, area_share, f">= {cfg.small_object_area}", area_share >= cfg.small_object_area,
         "2D box covers less than the minimum share of the image")
+    with np.errstate(invalid="ignore"):
+        lo, hi = dims.min(axis=1), dims.max(axis=1)
+        size_ok = np.isfinite(dims).all(axis=1) & (lo >= cfg.sanity_min_size_m) & (hi <= cfg.sanity_max_size_m)
+    # The dimension that breaks the bound is the value (NaN when one is not finite); else the largest.
+    size = np.where(np.isfinite(dims).all(axis=1), np.where(lo < cfg.sanity_min_size_m, lo, hi), np.nan)
+    add("sanity", everyone, size, f"[{cfg.sanity_min_size_m:g}, {cfg.sanity_max_size_m:g}] m", size_ok,
+        "box size is absurd for any object")
     return {k: np.concatenate([p[k] for p in parts]) if parts else np.array([]) for k in parts[0]} if parts else {}
 
 

@@ -113,6 +113,7 @@ def make_report(txn: Transaction, result: CommitResult, mon: RssMonitor) -> Inge
         annotations_in_file=txn.records_seen["annotations"],
         images_resolved=result.images_resolved,
         annotations_resolved=result.annotations_resolved,
+        warnings=list(txn.warnings),
     )
 
 

@@ -12,13 +12,21 @@ from datagen.config import Config
 from datagen.console import bytes_progress
 from datagen.ingest.categories import Vocabulary, category_rows
 from datagen.ingest.coco import _check_args, _is_int, check_images_seen, make_report
-from datagen.ingest.depth_files import DepthError, check_depth, depth_scale_of, find_depth
+from datagen.ingest.depth_files import (
+    DepthError,
+    check_depth,
+    configured_max_depth_m,
+    depth_scale_of,
+    find_depth,
+)
 from datagen.ingest.images import ImageRecord, check_image_file, outside_root, path_in_root
 from datagen.ingest.jsonstream import JsonStream
 from datagen.ingest.pipeline import (
     AnnotationFormat,
     iter_dicts,
+    nonfinite_in,
     read_categories,
+    show_values,
     stage_images,
     stream_annotations,
 )
@@ -103,7 +111,7 @@ def _omni_images(stream: JsonStream, txn: Transaction, images_dir: Path, counts:
         yield image if path is not None else outside_root(image, "file_path", root)
 
 
-def _make_check(verify: str, depth_dir: Path | None, depth_scale: float):
+def _make_check(verify: str, depth_dir: Path | None, depth_scale: float, max_depth_m: float):
     def check(rec: ImageRecord) -> ImageRecord:
         if rec.error_kind:
             return rec
@@ -117,7 +125,7 @@ def _make_check(verify: str, depth_dir: Path | None, depth_scale: float):
             scale = (
                 depth_scale_of(path, depth_scale)
                 if verify == "none"
-                else check_depth(path, rec.width, rec.height, depth_scale)
+                else check_depth(path, rec.width, rec.height, depth_scale, max_depth_m)
             )
         except DepthError as e:
             return rec.fail(e.kind, f"image {rec.source_image_id} ({rec.file_name}): {e}; skipped")
@@ -154,7 +162,11 @@ def _box2d(rec: dict) -> list | None:
 
 def _omni_box(rec: dict) -> tuple[Any, str | None, bool]:
     box = _box2d(rec)
-    return box, (None if box is not None else f"no known 2D box among {', '.join(BOX_KEYS)}"), False
+    if box is not None:
+        return box, None, False
+    odd = [f"{k} = {show_values(rec[k])} holds {', '.join(dict.fromkeys(nonfinite_in(rec[k])))}"
+           for k in BOX_KEYS if nonfinite_in(rec.get(k))]
+    return None, f"no known 2D box among {', '.join(BOX_KEYS)}" + (f" ({'; '.join(odd)})" if odd else ""), False
 
 
 OMNI3D_ANNOTATIONS = AnnotationFormat(
@@ -193,7 +205,7 @@ def ingest_omni3d(
             index = stage_images(
                 txn,
                 _omni_images(stream, txn, images_dir, counts),
-                _make_check(icfg.verify_images, depth_dir, float(depth_scale)),
+                _make_check(icfg.verify_images, depth_dir, float(depth_scale), configured_max_depth_m(config)),
                 int(icfg.io_threads),
             )
             txn.records_seen["images"] = counts["seen"]

@@ -15,7 +15,7 @@ import pyarrow as pa
 
 from datagen.ingest.categories import SourceCategory, Vocabulary
 from datagen.ingest.images import ImageRecord
-from datagen.ingest.jsonstream import JsonStream
+from datagen.ingest.jsonstream import NONFINITE_STRINGS, JsonStream
 from datagen.ingest.masks import MaskError, segmentation_to_rle
 from datagen.ingest.report import IngestFormatError
 from datagen.ingest.transaction import GT_BOX_TYPE, STAGED_ANNOTATIONS, STAGED_IMAGES, Transaction
@@ -28,6 +28,26 @@ def _is_number(v: Any) -> bool:
     return isinstance(v, int | float) and not isinstance(v, bool)
 
 
+def nonfinite_in(values: Any) -> list[str]:
+    """The NaN / Infinity / -Infinity among ``values`` (as floats or as the strings JsonStream reads them as)."""
+    if not isinstance(values, list | tuple):
+        return []
+    out = []
+    for v in values:
+        if isinstance(v, str) and v in NONFINITE_STRINGS:
+            out.append(v)
+        elif isinstance(v, float) and not math.isfinite(v):
+            out.append("NaN" if math.isnan(v) else ("Infinity" if v > 0 else "-Infinity"))
+    return out
+
+
+def show_values(values: Any) -> str:
+    """A box as the file wrote it: NaN and Infinity bare, other strings quoted."""
+    if not isinstance(values, list | tuple):
+        return repr(values)
+    return "[" + ", ".join(v if isinstance(v, str) and v in NONFINITE_STRINGS else repr(v) for v in values) + "]"
+
+
 def read_categories(
     stream: JsonStream, txn: Transaction, vocab: Vocabulary
 ) -> tuple[dict[str, str], list[tuple[str, SourceCategory]]]:
@@ -35,6 +55,7 @@ def read_categories(
     source = txn.source
     catmap: dict[str, str] = {}
     new: list[tuple[str, SourceCategory]] = []
+    first_of: dict[str, tuple[str, str]] = {}  # category_id -> the file's first (id, name) mapped to it
     seen = 0
     for i, rec in enumerate(stream.items("categories.item")):
         seen += 1
@@ -67,6 +88,14 @@ def read_categories(
         )
         category_id, is_new = vocab.resolve(source, cat)
         catmap[scid] = category_id
+        if category_id in first_of:
+            other_id, other_name = first_of[category_id]
+            txn.warnings.append(
+                f"{stream.path}: categories {other_id} ({other_name!r}) and {scid} ({name!r}) have one name "
+                f"(or synonym): both map to category {category_id!r}, so their annotations are merged"
+            )
+        else:
+            first_of[category_id] = (scid, name)
         if is_new:
             new.append((category_id, cat))
     if not catmap:
@@ -237,9 +266,12 @@ class AnnotationBuffer:
         bad = ~finite | empty | outside
         fmt = "[x, y, w, h]" if self.xywh else "[x1, y1, x2, y2]"
         for i in np.flatnonzero(bad):
-            what = f"annotation {source_ids[i]} (image {image_ids[i]}): bbox {fmt} = {boxes[i]}"
+            what = f"annotation {source_ids[i]} (image {image_ids[i]}): bbox {fmt} = {show_values(boxes[i])}"
             if not finite[i]:
-                kind, why = "invalid_bbox", "holds a non-numeric or non-finite value"
+                odd = nonfinite_in(boxes[i])
+                kind = "invalid_bbox"
+                why = (f"holds {', '.join(dict.fromkeys(odd))} (not a finite number)" if odd
+                       else "holds a non-numeric or non-finite value")
             elif empty[i]:
                 kind, why = "zero_area_bbox", "has zero area"
             else:

@@ -29,6 +29,8 @@ class IngestReport:
     ``images_in_file`` / ``annotations_in_file`` count the file's records, good or bad;
     ``images_resolved`` / ``annotations_resolved`` those of them now in the workspace (added by this
     ingest or already there), so an ingest that took nothing of a non-empty file shows as such.
+    ``warnings``: what the file does oddly without a row being skipped (two of its categories with one
+    name, merged into one category).
     """
 
     batch: str | None
@@ -47,6 +49,7 @@ class IngestReport:
     annotations_in_file: int = 0
     images_resolved: int = 0
     annotations_resolved: int = 0
+    warnings: list[str] = field(default_factory=list)
 
     @property
     def committed(self) -> bool:

@@ -218,6 +218,8 @@ class Transaction:
         self.flush_rows = int(config["ingest"].flush_rows)
         # Records of the file read by the image and annotation passes (good and bad alike).
         self.records_seen = {"images": 0, "annotations": 0}
+        # Oddities that skip no row (two categories of the file merged into one): reported, not recorded.
+        self.warnings: list[str] = []
 
     def __enter__(self) -> Transaction:
         self.ws.tmp_dir.mkdir(parents=True, exist_ok=True)
