@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import datetime as dt
 import fcntl
+import math
 import os
 import re
 import shutil
@@ -160,6 +161,75 @@ def copy_to_parquet(
                 writer.write_table(pa.Table.from_batches([batch]).cast(schema), row_group_size=row_group_size)
                 n += batch.num_rows
     return n
+
+
+def create_link_candidates(con: duckdb.DuckDBPyConnection, source: str, link_iou: float) -> None:
+    """TEMP TABLE ``link_cand (nid, eid, iou)``: every pair of a ``new_ann`` box and an ``annotations`` box
+    of another source on the same image and category, neither crowd, the existing one not itself linked,
+    whose boxes overlap (intersection > 0) with 2D IoU >= ``link_iou``.
+
+    Boxes are XYXY pixels. Instead of comparing every pair of an image and category (quadratic: 60K
+    boxes of one image are 3.6G pairs), boxes meet in a multi-level grid. A box's level is
+    L = ceil(log2(its longer side)), so it spans at most 2x2 cells of side 2^L; it is entered in the
+    cells it covers at its own level and at the D levels above. Two boxes are compared in the cells of
+    the larger one's level, where both are entered, and counted once: in the cell holding the top-left
+    corner of their intersection. IoU >= t > 0 implies each side ratio >= t (the intersection is at most
+    the shorter side times the other side), so the levels differ by at most ceil(log2(1/t)); D adds 1
+    for rounding (any t <= 0: every level). The pairs and IoU values are those of the full comparison,
+    computed with the same expressions; non-finite or empty boxes (which ingest refuses) never link.
+    """
+    q = con.execute
+    valid = "isfinite(b[1]) AND isfinite(b[2]) AND isfinite(b[3]) AND isfinite(b[4]) AND b[3] > b[1] AND b[4] > b[2]"
+    q(
+        f"""CREATE OR REPLACE TEMP TABLE link_boxes AS
+        WITH n AS (SELECT annotation_id AS id, image_id, category_id, bbox_xyxy AS b FROM new_ann
+                   WHERE NOT iscrowd),
+        e AS (SELECT annotation_id AS id, image_id, category_id, bbox_xyxy AS b FROM annotations a
+              WHERE NOT iscrowd AND link_to IS NULL AND source <> {sql_str(source)}
+                AND EXISTS (SELECT 1 FROM n WHERE n.image_id = a.image_id AND n.category_id = a.category_id))
+        SELECT side, id, image_id, category_id, b[1] AS x1, b[2] AS y1, b[3] AS x2, b[4] AS y2,
+               CAST(ceil(log2(greatest(b[3] - b[1], b[4] - b[2]))) AS INTEGER) AS level
+        FROM (SELECT 'n' AS side, * FROM n UNION ALL SELECT 'e' AS side, * FROM e)
+        WHERE {valid}"""
+    )
+    lo, hi = q("SELECT min(level), max(level) FROM link_boxes").fetchone()
+    span = (hi - lo) if lo is not None else 0
+    t = float(link_iou)
+    levels_up = min(span, max(0, math.ceil(-math.log2(t))) + 1) if t > 0 else span
+    q(
+        f"""CREATE OR REPLACE TEMP TABLE link_cells AS
+        WITH lv AS (SELECT *, unnest(generate_series(level, level + {int(levels_up)})) AS lv FROM link_boxes),
+        cx AS (SELECT *, unnest(generate_series(CAST(floor(x1 / pow(2.0, lv)) AS BIGINT),
+                                                CAST(floor(x2 / pow(2.0, lv)) AS BIGINT))) AS cx FROM lv)
+        SELECT side, id, image_id, category_id, x1, y1, x2, y2, level, lv, cx,
+               unnest(generate_series(CAST(floor(y1 / pow(2.0, lv)) AS BIGINT),
+                                      CAST(floor(y2 / pow(2.0, lv)) AS BIGINT))) AS cy
+        FROM cx"""
+    )
+    # Pairs meet at the larger box's level: a new box's own cells with every existing one's entry there
+    # (existing level <= new level), and a new box's upper entries with larger existing boxes' own cells.
+    q(
+        f"""CREATE TEMP TABLE link_cand AS
+        WITH n AS (SELECT * FROM link_cells WHERE side = 'n'), e AS (SELECT * FROM link_cells WHERE side = 'e'),
+        p AS (
+            SELECT n.id AS nid, e.id AS eid, n.lv, n.cx, n.cy, n.x1 AS nx1, n.y1 AS ny1, n.x2 AS nx2, n.y2 AS ny2,
+                   e.x1 AS ex1, e.y1 AS ey1, e.x2 AS ex2, e.y2 AS ey2
+            FROM n JOIN e USING (image_id, category_id, lv, cx, cy) WHERE n.lv = n.level
+            UNION ALL
+            SELECT n.id, e.id, n.lv, n.cx, n.cy, n.x1, n.y1, n.x2, n.y2, e.x1, e.y1, e.x2, e.y2
+            FROM n JOIN e USING (image_id, category_id, lv, cx, cy) WHERE n.lv > n.level AND e.lv = e.level),
+        c AS (
+            SELECT nid, eid, lv, cx, cy, greatest(nx1, ex1) AS rx, greatest(ny1, ey1) AS ry,
+                greatest(0.0, least(nx2, ex2) - greatest(nx1, ex1))
+                    * greatest(0.0, least(ny2, ey2) - greatest(ny1, ey1)) AS inter,
+                (nx2 - nx1) * (ny2 - ny1) AS area_n, (ex2 - ex1) * (ey2 - ey1) AS area_e
+            FROM p)
+        SELECT nid, eid, inter / (area_n + area_e - inter) AS iou FROM c
+        WHERE inter > 0 AND inter / (area_n + area_e - inter) >= {t!r}
+          AND CAST(floor(rx / pow(2.0, lv)) AS BIGINT) = cx AND CAST(floor(ry / pow(2.0, lv)) AS BIGINT) = cy"""
+    )
+    q("DROP TABLE link_cells")
+    q("DROP TABLE link_boxes")
 
 
 def recover(ws: Workspace) -> int:
@@ -544,42 +614,29 @@ class Transaction:
     def _link(self, con: duckdb.DuckDBPyConnection, link_iou: float) -> int:
         """Fill table ``links`` (nid → eid): the earlier source's annotation of the same object.
 
-        Candidates: same image and category, other source, neither crowd, the existing one canonical
-        (not itself linked), IoU >= link_iou. Matching is one-to-one: rounds of mutual best matches
-        (best IoU both ways, ties by id), so two new boxes never collapse onto one existing object.
+        Candidates (:func:`create_link_candidates`): same image and category, other source, neither
+        crowd, the existing one canonical (not itself linked), IoU >= link_iou. Matching is one-to-one:
+        rounds of mutual best matches (best IoU both ways, ties by id), so two new boxes never collapse
+        onto one existing object.
         """
         q = con.execute
-        q(
-            f"""CREATE TEMP TABLE link_cand AS
-            WITH c AS (
-                SELECT n.annotation_id AS nid, e.annotation_id AS eid,
-                    greatest(0.0, least(n.bbox_xyxy[3], e.bbox_xyxy[3])
-                                  - greatest(n.bbox_xyxy[1], e.bbox_xyxy[1]))
-                  * greatest(0.0, least(n.bbox_xyxy[4], e.bbox_xyxy[4])
-                                  - greatest(n.bbox_xyxy[2], e.bbox_xyxy[2])) AS inter,
-                    (n.bbox_xyxy[3] - n.bbox_xyxy[1]) * (n.bbox_xyxy[4] - n.bbox_xyxy[2]) AS area_n,
-                    (e.bbox_xyxy[3] - e.bbox_xyxy[1]) * (e.bbox_xyxy[4] - e.bbox_xyxy[2]) AS area_e
-                FROM (SELECT annotation_id, image_id, category_id, bbox_xyxy, iscrowd FROM new_ann) n
-                JOIN annotations e ON n.image_id = e.image_id AND n.category_id = e.category_id
-                WHERE NOT n.iscrowd AND NOT e.iscrowd AND e.link_to IS NULL
-                  AND e.source <> {sql_str(self.source)})
-            SELECT nid, eid, inter / (area_n + area_e - inter) AS iou FROM c
-            WHERE inter > 0 AND inter / (area_n + area_e - inter) >= {float(link_iou)!r}"""
-        )
+        create_link_candidates(con, self.source, link_iou)
         q("CREATE TEMP TABLE links (nid VARCHAR, eid VARCHAR, iou DOUBLE)")
         for _ in range(LINK_ROUNDS):
             q(
                 """INSERT INTO links
                 WITH open AS (
                     SELECT * FROM link_cand c
-                    WHERE NOT EXISTS (SELECT 1 FROM links l WHERE l.nid = c.nid OR l.eid = c.eid)),
+                    -- two anti-joins, not one on "nid = ... OR eid = ...", which is a nested loop
+                    WHERE NOT EXISTS (SELECT 1 FROM links l WHERE l.nid = c.nid)
+                      AND NOT EXISTS (SELECT 1 FROM links l WHERE l.eid = c.eid)),
                 r AS (SELECT *, row_number() OVER (PARTITION BY nid ORDER BY iou DESC, eid) AS rn,
                                 row_number() OVER (PARTITION BY eid ORDER BY iou DESC, nid) AS re FROM open)
                 SELECT nid, eid, iou FROM r WHERE rn = 1 AND re = 1"""
             )
             remaining = q(
-                "SELECT count(*) FROM link_cand c WHERE NOT EXISTS "
-                "(SELECT 1 FROM links l WHERE l.nid = c.nid OR l.eid = c.eid)"
+                "SELECT count(*) FROM link_cand c WHERE NOT EXISTS (SELECT 1 FROM links l WHERE l.nid = c.nid) "
+                "AND NOT EXISTS (SELECT 1 FROM links l WHERE l.eid = c.eid)"
             ).fetchone()[0]
             if not remaining:
                 break
