@@ -1,7 +1,8 @@
 """Cross-source linking at ingest: N annotations of one image ingested as source `a`, then the same
 objects (boxes moved by up to --jitter px) as source `b`, whose commit links each to its `a` twin by 2D
 IoU >= ingest.link_iou. Reports, per N, the second ingest's seconds, the link step's seconds (the
-commit's candidate search and matching, timed inside the ingest) and how many annotations it linked.
+commit's candidate search and matching, timed inside the ingest; wall and CPU of all threads, which a
+busy host inflates less) and how many annotations it linked.
 
     .venv/bin/python benchmarks/bench_link.py [--sizes 20000 60000] [--categories 1] [--image 4000x3000]
         [--min-box 8 --max-box 160] [--jitter 2] [--workdir DIR]
@@ -64,21 +65,23 @@ def _child(root: str, n: int, args: dict, out: mp.Queue) -> None:
     ws = Workspace.init(root_p / "ws")
     ingest_coco(ws, root_p / "a.json", images, "a")
 
-    timed = {"link_s": 0.0}
+    timed = {"link_s": 0.0, "link_cpu_s": 0.0}
     original = transaction.Transaction._link
 
     def link(self, con, link_iou):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         try:
             return original(self, con, link_iou)
         finally:
             timed["link_s"] += time.perf_counter() - t0
+            timed["link_cpu_s"] += time.process_time() - c0  # all of DuckDB's threads: less sensitive to load
 
     transaction.Transaction._link = link
     t0 = time.perf_counter()
     report = ingest_coco(ws, root_p / "b.json", images, "b")
     out.put({"annotations": n, "ingest_s": round(time.perf_counter() - t0, 2), "link_s": round(timed["link_s"], 2),
-             "linked": report.annotations_linked, "added": report.annotations_added})
+             "link_cpu_s": round(timed["link_cpu_s"], 2), "linked": report.annotations_linked,
+             "added": report.annotations_added})
 
 
 def main() -> None:
@@ -106,8 +109,8 @@ def main() -> None:
             p.start()
             r = q.get()
             p.join()
-            print(f"{r['annotations']:>8} annotations: second ingest {r['ingest_s']:7.2f} s, link {r['link_s']:7.2f} s, "
-                  f"{r['linked']} linked of {r['added']}")
+            print(f"{r['annotations']:>8} annotations: second ingest {r['ingest_s']:7.2f} s, link {r['link_s']:7.2f} s "
+                  f"(CPU {r['link_cpu_s']:.2f} s), {r['linked']} linked of {r['added']}")
             sys.stdout.flush()
     finally:
         if a.workdir is None:

@@ -105,11 +105,13 @@ def _tables(con: duckdb.DuckDBPyConnection, rng: np.random.Generator, n_new: int
 
 
 @pytest.mark.parametrize("t", [0.0, 1e-9, 0.1, 0.5, 0.7, 0.95, 1.0])
-def test_grid_candidates_equal_all_pairs(t: float) -> None:
+@pytest.mark.parametrize("all_pairs_max", [0, 4096, 10**9], ids=["grid", "mixed", "all_pairs"])
+def test_grid_candidates_equal_all_pairs(t: float, all_pairs_max: int, monkeypatch) -> None:
+    monkeypatch.setattr(transaction, "LINK_ALL_PAIRS_MAX", all_pairs_max)
     for seed in range(4):
         rng = np.random.default_rng(seed)
         con = duckdb.connect()
-        _tables(con, rng, 400, 500)
+        _tables(con, rng, 400 + 200 * seed, 500)  # groups of ~70-200 new x ~80 existing boxes
         con.execute(REFERENCE_CANDIDATES.format(source="'b'", t=repr(t)))
         want = con.execute("SELECT nid, eid, iou FROM link_cand ORDER BY 1, 2").fetchall()
         con.execute("DROP TABLE link_cand")

@@ -51,6 +51,7 @@ STAGE = "ingest"
 PART_RE = re.compile(r"^ingest-(\d{8}T\d{6}Z_[0-9a-f]{8})(?:-\d+)?\.parquet$")
 ANNOTATION_ROW_GROUP = 16_384
 LINK_ROUNDS = 8
+LINK_ALL_PAIRS_MAX = 4096  # a group of an image and category with more new x existing pairs uses the grid
 
 _F64 = pa.float64()
 _VEC4 = arrow_schema(AnnotationRow).field("bbox_xyxy").type
@@ -169,66 +170,117 @@ def create_link_candidates(con: duckdb.DuckDBPyConnection, source: str, link_iou
     whose boxes overlap (intersection > 0) with 2D IoU >= ``link_iou``.
 
     Boxes are XYXY pixels. Instead of comparing every pair of an image and category (quadratic: 60K
-    boxes of one image are 3.6G pairs), boxes meet in a multi-level grid. A box's level is
-    L = ceil(log2(its longer side)), so it spans at most 2x2 cells of side 2^L; it is entered in the
-    cells it covers at its own level and at the D levels above. Two boxes are compared in the cells of
-    the larger one's level, where both are entered, and counted once: in the cell holding the top-left
-    corner of their intersection. IoU >= t > 0 implies each side ratio >= t (the intersection is at most
-    the shorter side times the other side), so the levels differ by at most ceil(log2(1/t)); D adds 1
-    for rounding (any t <= 0: every level). The pairs and IoU values are those of the full comparison,
-    computed with the same expressions; non-finite or empty boxes (which ingest refuses) never link.
+    boxes of one image are 3.6G pairs), boxes meet in a multi-level grid over their top-left corners.
+    A box's level is L with 2^(L-1) < longer side <= 2^L. IoU >= t implies, for the intersection's
+    width iw, iw >= t * max(w) (the intersection is at most the shorter height times iw, the union at
+    least either area) and iw <= w - |dx1| for the box whose x1 is smaller, so |dx1| <= (1 - t) * max(w)
+    (< max(w) for any t <= 0, since the boxes overlap), the same for y; and each side ratio >= t, so the
+    levels differ by at most D = ceil(log2(1/t)) (1 at the default 0.7; t <= 0: every level). At level
+    lv, with r = min(1, 1 - t) * 2^lv (plus 1e-6 of it for rounding), an existing box enters the one
+    cell of side r holding its corner, a new box the (at most 3x3) cells its corner's r-square covers,
+    each at its own level and the D above; two boxes are compared at the larger one's level only. The
+    pairs and IoU values are those of the full comparison, computed with the same expressions;
+    non-finite or empty boxes (which ingest refuses) never link there. A group (image and category)
+    with at most LINK_ALL_PAIRS_MAX new x existing pairs, the common case, compares them all (the
+    join this replaced): cheaper than its grid cells; only larger groups (``link_big``) use the grid.
     """
     q = con.execute
-    valid = "isfinite(b[1]) AND isfinite(b[2]) AND isfinite(b[3]) AND isfinite(b[4]) AND b[3] > b[1] AND b[4] > b[2]"
-    q(
-        f"""CREATE OR REPLACE TEMP TABLE link_boxes AS
-        WITH n AS (SELECT annotation_id AS id, image_id, category_id, bbox_xyxy AS b FROM new_ann
-                   WHERE NOT iscrowd),
-        e AS (SELECT annotation_id AS id, image_id, category_id, bbox_xyxy AS b FROM annotations a
-              WHERE NOT iscrowd AND link_to IS NULL AND source <> {sql_str(source)}
-                AND EXISTS (SELECT 1 FROM n WHERE n.image_id = a.image_id AND n.category_id = a.category_id))
-        SELECT side, id, image_id, category_id, b[1] AS x1, b[2] AS y1, b[3] AS x2, b[4] AS y2,
-               CAST(ceil(log2(greatest(b[3] - b[1], b[4] - b[2]))) AS INTEGER) AS level
-        FROM (SELECT 'n' AS side, * FROM n UNION ALL SELECT 'e' AS side, * FROM e)
-        WHERE {valid}"""
-    )
-    lo, hi = q("SELECT min(level), max(level) FROM link_boxes").fetchone()
-    span = (hi - lo) if lo is not None else 0
     t = float(link_iou)
-    levels_up = min(span, max(0, math.ceil(-math.log2(t))) + 1) if t > 0 else span
+    src = sql_str(source)
+    existing = f"SELECT * FROM annotations WHERE NOT iscrowd AND link_to IS NULL AND source <> {src}"
+    # Groups (image, category) with more than LINK_ALL_PAIRS_MAX pairs; usually none.
     q(
-        f"""CREATE OR REPLACE TEMP TABLE link_cells AS
-        WITH lv AS (SELECT *, unnest(generate_series(level, level + {int(levels_up)})) AS lv FROM link_boxes),
-        cx AS (SELECT *, unnest(generate_series(CAST(floor(x1 / pow(2.0, lv)) AS BIGINT),
-                                                CAST(floor(x2 / pow(2.0, lv)) AS BIGINT))) AS cx FROM lv)
-        SELECT side, id, image_id, category_id, x1, y1, x2, y2, level, lv, cx,
-               unnest(generate_series(CAST(floor(y1 / pow(2.0, lv)) AS BIGINT),
-                                      CAST(floor(y2 / pow(2.0, lv)) AS BIGINT))) AS cy
-        FROM cx"""
+        f"""CREATE OR REPLACE TEMP TABLE link_big AS
+        WITH nc AS (SELECT image_id, category_id, count(*) AS k FROM new_ann WHERE NOT iscrowd GROUP BY ALL),
+        ec AS (SELECT image_id, category_id, count(*) AS k FROM ({existing}) a JOIN nc USING (image_id, category_id)
+               GROUP BY ALL)
+        SELECT image_id, category_id, CAST(row_number() OVER () AS BIGINT) AS g
+        FROM nc JOIN ec USING (image_id, category_id) WHERE nc.k * ec.k > {LINK_ALL_PAIRS_MAX}"""
     )
-    # Pairs meet at the larger box's level: a new box's own cells with every existing one's entry there
-    # (existing level <= new level), and a new box's upper entries with larger existing boxes' own cells.
+    big = q("SELECT count(*) FROM link_big").fetchone()[0] > 0
+    skip_big = ("AND NOT EXISTS (SELECT 1 FROM link_big b WHERE b.image_id = n.image_id "
+                "AND b.category_id = n.category_id)") if big else ""
+    pairs = [
+        f"""SELECT n.annotation_id AS nid, e.annotation_id AS eid, n.bbox_xyxy[1] AS nx1, n.bbox_xyxy[2] AS ny1,
+               n.bbox_xyxy[3] AS nx2, n.bbox_xyxy[4] AS ny2, e.bbox_xyxy[1] AS ex1, e.bbox_xyxy[2] AS ey1,
+               e.bbox_xyxy[3] AS ex2, e.bbox_xyxy[4] AS ey2
+        FROM (SELECT * FROM new_ann WHERE NOT iscrowd) n
+        JOIN ({existing}) e ON n.image_id = e.image_id AND n.category_id = e.category_id
+        WHERE TRUE {skip_big}"""
+    ]
+    if big:
+        _link_grid_cells(con, existing, t)
+        # A pair meets at the larger box's level: a new box's own cells with an existing box's entry at
+        # that level (existing level <= new level), or a new box's upper entries with a larger box's own
+        # cell; an existing box has one cell per level and a new box's cells differ, so no pair comes twice.
+        pairs += [
+            """SELECT n.id, e.id, n.x1, n.y1, n.x2, n.y2, e.x1, e.y1, e.x2, e.y2
+            FROM (SELECT * FROM link_cells WHERE side = 'n') n JOIN (SELECT * FROM link_cells WHERE side = 'e') e
+            USING (g, lv, cx, cy) WHERE n.lv = n.level""",
+            """SELECT n.id, e.id, n.x1, n.y1, n.x2, n.y2, e.x1, e.y1, e.x2, e.y2
+            FROM (SELECT * FROM link_cells WHERE side = 'n') n JOIN (SELECT * FROM link_cells WHERE side = 'e') e
+            USING (g, lv, cx, cy) WHERE n.lv > n.level AND e.lv = e.level""",
+        ]
     q(
         f"""CREATE TEMP TABLE link_cand AS
-        WITH n AS (SELECT * FROM link_cells WHERE side = 'n'), e AS (SELECT * FROM link_cells WHERE side = 'e'),
-        p AS (
-            SELECT n.id AS nid, e.id AS eid, n.lv, n.cx, n.cy, n.x1 AS nx1, n.y1 AS ny1, n.x2 AS nx2, n.y2 AS ny2,
-                   e.x1 AS ex1, e.y1 AS ey1, e.x2 AS ex2, e.y2 AS ey2
-            FROM n JOIN e USING (image_id, category_id, lv, cx, cy) WHERE n.lv = n.level
-            UNION ALL
-            SELECT n.id, e.id, n.lv, n.cx, n.cy, n.x1, n.y1, n.x2, n.y2, e.x1, e.y1, e.x2, e.y2
-            FROM n JOIN e USING (image_id, category_id, lv, cx, cy) WHERE n.lv > n.level AND e.lv = e.level),
+        WITH p AS ({" UNION ALL ".join(pairs)}),
         c AS (
-            SELECT nid, eid, lv, cx, cy, greatest(nx1, ex1) AS rx, greatest(ny1, ey1) AS ry,
+            SELECT nid, eid,
                 greatest(0.0, least(nx2, ex2) - greatest(nx1, ex1))
                     * greatest(0.0, least(ny2, ey2) - greatest(ny1, ey1)) AS inter,
                 (nx2 - nx1) * (ny2 - ny1) AS area_n, (ex2 - ex1) * (ey2 - ey1) AS area_e
             FROM p)
         SELECT nid, eid, inter / (area_n + area_e - inter) AS iou FROM c
-        WHERE inter > 0 AND inter / (area_n + area_e - inter) >= {t!r}
-          AND CAST(floor(rx / pow(2.0, lv)) AS BIGINT) = cx AND CAST(floor(ry / pow(2.0, lv)) AS BIGINT) = cy"""
+        WHERE inter > 0 AND inter / (area_n + area_e - inter) >= {t!r}"""
     )
-    q("DROP TABLE link_cells")
+    q("DROP TABLE IF EXISTS link_cells")
+    q("DROP TABLE link_big")
+
+
+def _link_grid_cells(con: duckdb.DuckDBPyConnection, existing: str, t: float) -> None:
+    """TEMP TABLE ``link_cells``: the grid entries of the boxes of the ``link_big`` groups (see
+    :func:`create_link_candidates`): side n|e, id, group g, the box, its level, the entry's level lv
+    and cell (cx, cy)."""
+    q = con.execute
+    valid = "isfinite(b[1]) AND isfinite(b[2]) AND isfinite(b[3]) AND isfinite(b[4]) AND b[3] > b[1] AND b[4] > b[2]"
+    q(
+        f"""CREATE OR REPLACE TEMP TABLE link_boxes AS
+        WITH boxes AS (
+            SELECT 'n' AS side, annotation_id AS id, g, bbox_xyxy AS b
+            FROM new_ann JOIN link_big USING (image_id, category_id) WHERE NOT iscrowd
+            UNION ALL
+            SELECT 'e', annotation_id, g, bbox_xyxy FROM ({existing}) a JOIN link_big USING (image_id, category_id)),
+        sized AS (
+            SELECT side, id, g, b[1] AS x1, b[2] AS y1, b[3] AS x2, b[4] AS y2,
+                   greatest(b[3] - b[1], b[4] - b[2]) AS m, CAST(ceil(log2(m)) AS INTEGER) AS l0
+            FROM boxes WHERE {valid})
+        -- the exact level, 2^(level-1) < m <= 2^level (log2 may round across a power of two)
+        SELECT side, id, g, x1, y1, x2, y2,
+               CASE WHEN m > pow(2.0, l0) THEN l0 + 1 WHEN m <= pow(2.0, l0 - 1) THEN l0 - 1 ELSE l0 END AS level
+        FROM sized"""
+    )
+    lo, hi = q("SELECT min(level), max(level) FROM link_boxes").fetchone()
+    span = (hi - lo) if lo is not None else 0
+    # 1e-6: the IoU as computed may exceed the exact one by a few ulps, which must not cost a pair
+    levels_up = min(span, max(0, math.ceil(-math.log2(t) + 1e-6))) if t > 0 else span
+    reach = min(1.0, 1.0 - t) + 1e-6  # corner offsets reach at most this share of 2^level
+    cell = f"({reach!r} * pow(2.0, lv))"
+    q(
+        f"""CREATE OR REPLACE TEMP TABLE link_cells AS
+        WITH lv AS (SELECT *, unnest(generate_series(level, level + {int(levels_up)})) AS lv FROM link_boxes),
+        e AS (SELECT side, id, g, x1, y1, x2, y2, level, lv, CAST(floor(x1 / {cell}) AS BIGINT) AS cx,
+                     CAST(floor(y1 / {cell}) AS BIGINT) AS cy FROM lv WHERE side = 'e'),
+        nx AS (SELECT *, {reach!r} * pow(2.0, lv) AS r,
+                      unnest(generate_series(CAST(floor((x1 - r) / {cell}) AS BIGINT),
+                                             CAST(floor((x1 + r) / {cell}) AS BIGINT))) AS cx
+               FROM lv WHERE side = 'n')
+        SELECT * FROM e
+        UNION ALL
+        SELECT side, id, g, x1, y1, x2, y2, level, lv, cx,
+               unnest(generate_series(CAST(floor((y1 - r) / {cell}) AS BIGINT),
+                                      CAST(floor((y1 + r) / {cell}) AS BIGINT))) AS cy
+        FROM nx"""
+    )
     q("DROP TABLE link_boxes")
 
 
