@@ -198,15 +198,17 @@ def create_link_candidates(con: duckdb.DuckDBPyConnection, source: str, link_iou
         FROM nc JOIN ec USING (image_id, category_id) WHERE nc.k * ec.k > {LINK_ALL_PAIRS_MAX}"""
     )
     big = q("SELECT count(*) FROM link_big").fetchone()[0] > 0
-    skip_big = ("AND NOT EXISTS (SELECT 1 FROM link_big b WHERE b.image_id = n.image_id "
-                "AND b.category_id = n.category_id)") if big else ""
+    small_new = "SELECT annotation_id, image_id, category_id, bbox_xyxy FROM new_ann WHERE NOT iscrowd"
+    if big:
+        # Its own statement, so that the big groups leave before the join (not after it, quadratically).
+        q(f"""CREATE OR REPLACE TEMP TABLE link_small_new AS {small_new} AND NOT EXISTS (
+              SELECT 1 FROM link_big b WHERE b.image_id = new_ann.image_id AND b.category_id = new_ann.category_id)""")
+        small_new = "SELECT * FROM link_small_new"
     pairs = [
         f"""SELECT n.annotation_id AS nid, e.annotation_id AS eid, n.bbox_xyxy[1] AS nx1, n.bbox_xyxy[2] AS ny1,
                n.bbox_xyxy[3] AS nx2, n.bbox_xyxy[4] AS ny2, e.bbox_xyxy[1] AS ex1, e.bbox_xyxy[2] AS ey1,
                e.bbox_xyxy[3] AS ex2, e.bbox_xyxy[4] AS ey2
-        FROM (SELECT * FROM new_ann WHERE NOT iscrowd) n
-        JOIN ({existing}) e ON n.image_id = e.image_id AND n.category_id = e.category_id
-        WHERE TRUE {skip_big}"""
+        FROM ({small_new}) n JOIN ({existing}) e ON n.image_id = e.image_id AND n.category_id = e.category_id"""
     ]
     if big:
         _link_grid_cells(con, existing, t)
@@ -233,8 +235,8 @@ def create_link_candidates(con: duckdb.DuckDBPyConnection, source: str, link_iou
         SELECT nid, eid, inter / (area_n + area_e - inter) AS iou FROM c
         WHERE inter > 0 AND inter / (area_n + area_e - inter) >= {t!r}"""
     )
-    q("DROP TABLE IF EXISTS link_cells")
-    q("DROP TABLE link_big")
+    for name in ("link_cells", "link_small_new", "link_big"):
+        q(f"DROP TABLE IF EXISTS {name}")
 
 
 def _link_grid_cells(con: duckdb.DuckDBPyConnection, existing: str, t: float) -> None:
