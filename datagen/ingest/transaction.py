@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import datetime as dt
 import fcntl
+import math
 import os
 import re
 import shutil
@@ -50,6 +51,7 @@ STAGE = "ingest"
 PART_RE = re.compile(r"^ingest-(\d{8}T\d{6}Z_[0-9a-f]{8})(?:-\d+)?\.parquet$")
 ANNOTATION_ROW_GROUP = 16_384
 LINK_ROUNDS = 8
+LINK_ALL_PAIRS_MAX = 4096  # a group of an image and category with more new x existing pairs uses the grid
 
 _F64 = pa.float64()
 _VEC4 = arrow_schema(AnnotationRow).field("bbox_xyxy").type
@@ -162,6 +164,128 @@ def copy_to_parquet(
     return n
 
 
+def create_link_candidates(con: duckdb.DuckDBPyConnection, source: str, link_iou: float) -> None:
+    """TEMP TABLE ``link_cand (nid, eid, iou)``: every pair of a ``new_ann`` box and an ``annotations`` box
+    of another source on the same image and category, neither crowd, the existing one not itself linked,
+    whose boxes overlap (intersection > 0) with 2D IoU >= ``link_iou``.
+
+    Boxes are XYXY pixels. Instead of comparing every pair of an image and category (quadratic: 60K
+    boxes of one image are 3.6G pairs), boxes meet in a multi-level grid over their top-left corners.
+    A box's level is L with 2^(L-1) < longer side <= 2^L. IoU >= t implies, for the intersection's
+    width iw, iw >= t * max(w) (the intersection is at most the shorter height times iw, the union at
+    least either area) and iw <= w - |dx1| for the box whose x1 is smaller, so |dx1| <= (1 - t) * max(w)
+    (< max(w) for any t <= 0, since the boxes overlap), the same for y; and each side ratio >= t, so the
+    levels differ by at most D = ceil(log2(1/t)) (1 at the default 0.7; t <= 0: every level). At level
+    lv, with r = min(1, 1 - t) * 2^lv (plus 1e-6 of it for rounding), an existing box enters the one
+    cell of side r holding its corner, a new box the (at most 3x3) cells its corner's r-square covers,
+    each at its own level and the D above; two boxes are compared at the larger one's level only. The
+    pairs and IoU values are those of the full comparison, computed with the same expressions;
+    non-finite or empty boxes (which ingest refuses) never link there. A group (image and category)
+    with at most LINK_ALL_PAIRS_MAX new x existing pairs, the common case, compares them all (the
+    join this replaced): cheaper than its grid cells; only larger groups (``link_big``) use the grid.
+    """
+    q = con.execute
+    t = float(link_iou)
+    src = sql_str(source)
+    existing = f"SELECT * FROM annotations WHERE NOT iscrowd AND link_to IS NULL AND source <> {src}"
+    # Groups (image, category) with more than LINK_ALL_PAIRS_MAX pairs; usually none.
+    q(
+        f"""CREATE OR REPLACE TEMP TABLE link_big AS
+        WITH nc AS (SELECT image_id, category_id, count(*) AS k FROM new_ann WHERE NOT iscrowd GROUP BY ALL),
+        ec AS (SELECT image_id, category_id, count(*) AS k FROM ({existing}) a JOIN nc USING (image_id, category_id)
+               GROUP BY ALL)
+        SELECT image_id, category_id, CAST(row_number() OVER () AS BIGINT) AS g
+        FROM nc JOIN ec USING (image_id, category_id) WHERE nc.k * ec.k > {LINK_ALL_PAIRS_MAX}"""
+    )
+    big = q("SELECT count(*) FROM link_big").fetchone()[0] > 0
+    small_new = "SELECT annotation_id, image_id, category_id, bbox_xyxy FROM new_ann WHERE NOT iscrowd"
+    if big:
+        # Its own statement, so that the big groups leave before the join (not after it, quadratically).
+        q(f"""CREATE OR REPLACE TEMP TABLE link_small_new AS {small_new} AND NOT EXISTS (
+              SELECT 1 FROM link_big b WHERE b.image_id = new_ann.image_id AND b.category_id = new_ann.category_id)""")
+        small_new = "SELECT * FROM link_small_new"
+    pairs = [
+        f"""SELECT n.annotation_id AS nid, e.annotation_id AS eid, n.bbox_xyxy[1] AS nx1, n.bbox_xyxy[2] AS ny1,
+               n.bbox_xyxy[3] AS nx2, n.bbox_xyxy[4] AS ny2, e.bbox_xyxy[1] AS ex1, e.bbox_xyxy[2] AS ey1,
+               e.bbox_xyxy[3] AS ex2, e.bbox_xyxy[4] AS ey2
+        FROM ({small_new}) n JOIN ({existing}) e ON n.image_id = e.image_id AND n.category_id = e.category_id"""
+    ]
+    if big:
+        _link_grid_cells(con, existing, t)
+        # A pair meets at the larger box's level: a new box's own cells with an existing box's entry at
+        # that level (existing level <= new level), or a new box's upper entries with a larger box's own
+        # cell; an existing box has one cell per level and a new box's cells differ, so no pair comes twice.
+        pairs += [
+            """SELECT n.id, e.id, n.x1, n.y1, n.x2, n.y2, e.x1, e.y1, e.x2, e.y2
+            FROM (SELECT * FROM link_cells WHERE side = 'n') n JOIN (SELECT * FROM link_cells WHERE side = 'e') e
+            USING (g, lv, cx, cy) WHERE n.lv = n.level""",
+            """SELECT n.id, e.id, n.x1, n.y1, n.x2, n.y2, e.x1, e.y1, e.x2, e.y2
+            FROM (SELECT * FROM link_cells WHERE side = 'n') n JOIN (SELECT * FROM link_cells WHERE side = 'e') e
+            USING (g, lv, cx, cy) WHERE n.lv > n.level AND e.lv = e.level""",
+        ]
+    q(
+        f"""CREATE TEMP TABLE link_cand AS
+        WITH p AS ({" UNION ALL ".join(pairs)}),
+        c AS (
+            SELECT nid, eid,
+                greatest(0.0, least(nx2, ex2) - greatest(nx1, ex1))
+                    * greatest(0.0, least(ny2, ey2) - greatest(ny1, ey1)) AS inter,
+                (nx2 - nx1) * (ny2 - ny1) AS area_n, (ex2 - ex1) * (ey2 - ey1) AS area_e
+            FROM p)
+        SELECT nid, eid, inter / (area_n + area_e - inter) AS iou FROM c
+        WHERE inter > 0 AND inter / (area_n + area_e - inter) >= {t!r}"""
+    )
+    for name in ("link_cells", "link_small_new", "link_big"):
+        q(f"DROP TABLE IF EXISTS {name}")
+
+
+def _link_grid_cells(con: duckdb.DuckDBPyConnection, existing: str, t: float) -> None:
+    """TEMP TABLE ``link_cells``: the grid entries of the boxes of the ``link_big`` groups (see
+    :func:`create_link_candidates`): side n|e, id, group g, the box, its level, the entry's level lv
+    and cell (cx, cy)."""
+    q = con.execute
+    valid = "isfinite(b[1]) AND isfinite(b[2]) AND isfinite(b[3]) AND isfinite(b[4]) AND b[3] > b[1] AND b[4] > b[2]"
+    q(
+        f"""CREATE OR REPLACE TEMP TABLE link_boxes AS
+        WITH boxes AS (
+            SELECT 'n' AS side, annotation_id AS id, g, bbox_xyxy AS b
+            FROM new_ann JOIN link_big USING (image_id, category_id) WHERE NOT iscrowd
+            UNION ALL
+            SELECT 'e', annotation_id, g, bbox_xyxy FROM ({existing}) a JOIN link_big USING (image_id, category_id)),
+        sized AS (
+            SELECT side, id, g, b[1] AS x1, b[2] AS y1, b[3] AS x2, b[4] AS y2,
+                   greatest(b[3] - b[1], b[4] - b[2]) AS m, CAST(ceil(log2(m)) AS INTEGER) AS l0
+            FROM boxes WHERE {valid})
+        -- the exact level, 2^(level-1) < m <= 2^level (log2 may round across a power of two)
+        SELECT side, id, g, x1, y1, x2, y2,
+               CASE WHEN m > pow(2.0, l0) THEN l0 + 1 WHEN m <= pow(2.0, l0 - 1) THEN l0 - 1 ELSE l0 END AS level
+        FROM sized"""
+    )
+    lo, hi = q("SELECT min(level), max(level) FROM link_boxes").fetchone()
+    span = (hi - lo) if lo is not None else 0
+    # 1e-6: the IoU as computed may exceed the exact one by a few ulps, which must not cost a pair
+    levels_up = min(span, max(0, math.ceil(-math.log2(t) + 1e-6))) if t > 0 else span
+    reach = min(1.0, 1.0 - t) + 1e-6  # corner offsets reach at most this share of 2^level
+    cell = f"({reach!r} * pow(2.0, lv))"
+    q(
+        f"""CREATE OR REPLACE TEMP TABLE link_cells AS
+        WITH lv AS (SELECT *, unnest(generate_series(level, level + {int(levels_up)})) AS lv FROM link_boxes),
+        e AS (SELECT side, id, g, x1, y1, x2, y2, level, lv, CAST(floor(x1 / {cell}) AS BIGINT) AS cx,
+                     CAST(floor(y1 / {cell}) AS BIGINT) AS cy FROM lv WHERE side = 'e'),
+        nx AS (SELECT *, {reach!r} * pow(2.0, lv) AS r,
+                      unnest(generate_series(CAST(floor((x1 - r) / {cell}) AS BIGINT),
+                                             CAST(floor((x1 + r) / {cell}) AS BIGINT))) AS cx
+               FROM lv WHERE side = 'n')
+        SELECT * FROM e
+        UNION ALL
+        SELECT side, id, g, x1, y1, x2, y2, level, lv, cx,
+               unnest(generate_series(CAST(floor((y1 - r) / {cell}) AS BIGINT),
+                                      CAST(floor((y1 + r) / {cell}) AS BIGINT))) AS cy
+        FROM nx"""
+    )
+    q("DROP TABLE link_boxes")
+
+
 def recover(ws: Workspace) -> int:
     """Remove parts of ingest batches that never committed (no IngestBatchRow) and stale staging
     folders. Returns the number of parts removed. Call with the ingest lock held."""
@@ -218,6 +342,8 @@ class Transaction:
         self.flush_rows = int(config["ingest"].flush_rows)
         # Records of the file read by the image and annotation passes (good and bad alike).
         self.records_seen = {"images": 0, "annotations": 0}
+        # Oddities that skip no row (two categories of the file merged into one): reported, not recorded.
+        self.warnings: list[str] = []
 
     def __enter__(self) -> Transaction:
         self.ws.tmp_dir.mkdir(parents=True, exist_ok=True)
@@ -542,42 +668,29 @@ class Transaction:
     def _link(self, con: duckdb.DuckDBPyConnection, link_iou: float) -> int:
         """Fill table ``links`` (nid → eid): the earlier source's annotation of the same object.
 
-        Candidates: same image and category, other source, neither crowd, the existing one canonical
-        (not itself linked), IoU >= link_iou. Matching is one-to-one: rounds of mutual best matches
-        (best IoU both ways, ties by id), so two new boxes never collapse onto one existing object.
+        Candidates (:func:`create_link_candidates`): same image and category, other source, neither
+        crowd, the existing one canonical (not itself linked), IoU >= link_iou. Matching is one-to-one:
+        rounds of mutual best matches (best IoU both ways, ties by id), so two new boxes never collapse
+        onto one existing object.
         """
         q = con.execute
-        q(
-            f"""CREATE TEMP TABLE link_cand AS
-            WITH c AS (
-                SELECT n.annotation_id AS nid, e.annotation_id AS eid,
-                    greatest(0.0, least(n.bbox_xyxy[3], e.bbox_xyxy[3])
-                                  - greatest(n.bbox_xyxy[1], e.bbox_xyxy[1]))
-                  * greatest(0.0, least(n.bbox_xyxy[4], e.bbox_xyxy[4])
-                                  - greatest(n.bbox_xyxy[2], e.bbox_xyxy[2])) AS inter,
-                    (n.bbox_xyxy[3] - n.bbox_xyxy[1]) * (n.bbox_xyxy[4] - n.bbox_xyxy[2]) AS area_n,
-                    (e.bbox_xyxy[3] - e.bbox_xyxy[1]) * (e.bbox_xyxy[4] - e.bbox_xyxy[2]) AS area_e
-                FROM (SELECT annotation_id, image_id, category_id, bbox_xyxy, iscrowd FROM new_ann) n
-                JOIN annotations e ON n.image_id = e.image_id AND n.category_id = e.category_id
-                WHERE NOT n.iscrowd AND NOT e.iscrowd AND e.link_to IS NULL
-                  AND e.source <> {sql_str(self.source)})
-            SELECT nid, eid, inter / (area_n + area_e - inter) AS iou FROM c
-            WHERE inter > 0 AND inter / (area_n + area_e - inter) >= {float(link_iou)!r}"""
-        )
+        create_link_candidates(con, self.source, link_iou)
         q("CREATE TEMP TABLE links (nid VARCHAR, eid VARCHAR, iou DOUBLE)")
         for _ in range(LINK_ROUNDS):
             q(
                 """INSERT INTO links
                 WITH open AS (
                     SELECT * FROM link_cand c
-                    WHERE NOT EXISTS (SELECT 1 FROM links l WHERE l.nid = c.nid OR l.eid = c.eid)),
+                    -- two anti-joins, not one on "nid = ... OR eid = ...", which is a nested loop
+                    WHERE NOT EXISTS (SELECT 1 FROM links l WHERE l.nid = c.nid)
+                      AND NOT EXISTS (SELECT 1 FROM links l WHERE l.eid = c.eid)),
                 r AS (SELECT *, row_number() OVER (PARTITION BY nid ORDER BY iou DESC, eid) AS rn,
                                 row_number() OVER (PARTITION BY eid ORDER BY iou DESC, nid) AS re FROM open)
                 SELECT nid, eid, iou FROM r WHERE rn = 1 AND re = 1"""
             )
             remaining = q(
-                "SELECT count(*) FROM link_cand c WHERE NOT EXISTS "
-                "(SELECT 1 FROM links l WHERE l.nid = c.nid OR l.eid = c.eid)"
+                "SELECT count(*) FROM link_cand c WHERE NOT EXISTS (SELECT 1 FROM links l WHERE l.nid = c.nid) "
+                "AND NOT EXISTS (SELECT 1 FROM links l WHERE l.eid = c.eid)"
             ).fetchone()[0]
             if not remaining:
                 break
