@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import time
 from pathlib import Path
 
@@ -19,6 +20,8 @@ class ToyConfig(BaseModel):
     crash_shards: list[int] = Field(default_factory=list, description="shards that crash while crash_marker exists")
     crash_marker: str = Field("", description="file whose existence arms crash_shards (not part of the data)")
     scale: float = Field(1.0, description="multiplies every value")
+    transient_marker: str = Field("", description="file whose existence makes every row raise transient_kind")
+    transient_kind: str = Field("memory", description="memory | disk_full | timeout (the resource failure raised)")
 
 
 register_section("toy", ToyConfig)
@@ -44,6 +47,17 @@ class ToySumRow(Row):
     total: float
 
 
+def _transient(kind: str, key: str) -> BaseException:
+    """A resource failure as a real one would surface (numpy's MemoryError, write's ENOSPC, a timeout)."""
+    if kind == "memory":
+        return MemoryError(f"Unable to allocate 3.2 GiB for an array ({key})")
+    if kind == "disk_full":
+        return OSError(errno.ENOSPC, "No space left on device", f"/tmp/{key}.npy")
+    if kind == "timeout":
+        return TimeoutError(f"model server did not answer within 60 s ({key})")
+    raise ValueError(f"unknown transient kind {kind!r}")
+
+
 @register_stage
 class ToyStage(ShardStage):
     name = "toy"
@@ -61,6 +75,9 @@ class ToyStage(ShardStage):
             yield r["annotation_id"], r
 
     def process(self, ann, config):
+        cfg = config["toy"]
+        if cfg.transient_marker and Path(cfg.transient_marker).exists():
+            raise _transient(cfg.transient_kind, ann["annotation_id"])
         if ann["category_id"] == "bad":
             raise RowError("bad_category", f"annotation {ann['annotation_id']}: category 'bad' is refused")
         if config["toy"].delay_s:

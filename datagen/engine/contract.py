@@ -12,6 +12,7 @@ never imports ``stages`` by name.
 
 from __future__ import annotations
 
+import errno
 import hashlib
 from collections.abc import Iterable
 from dataclasses import dataclass, field
@@ -77,8 +78,50 @@ class GroupOutput:
     errors: list[ItemError] = field(default_factory=list)
 
 
+# OSError numbers that say "the machine ran short" (space, memory, file handles, time), not "this row is bad".
+TRANSIENT_ERRNOS = frozenset(
+    n for n in (getattr(errno, name, None) for name in (
+        "ENOSPC", "EDQUOT", "ENOMEM", "EMFILE", "ENFILE", "EAGAIN", "ETIMEDOUT", "ENOBUFS",
+    )) if n is not None
+)
+
+
+def is_transient(e: BaseException) -> bool:
+    """Whether ``e`` is a resource failure (out of memory, disk full, a timeout) rather than bad data.
+
+    A transient failure says nothing about the row being processed: it must fail the shard (so a
+    rerun retries it), never become an ``errors`` row of a finished shard. A :class:`RowError` is
+    always a data error; otherwise the exception and its explicit causes (``raise X from e``) are
+    checked, so a stage that wraps a MemoryError still fails its shard.
+    """
+    seen: BaseException | None = e
+    for _ in range(8):  # a cause chain is short; the bound guards against cycles
+        if seen is None or isinstance(seen, RowError):
+            return False
+        if isinstance(seen, MemoryError | TimeoutError):
+            return True
+        if isinstance(seen, OSError) and seen.errno in TRANSIENT_ERRNOS:
+            return True
+        # httpx / requests / ray timeouts do not derive from TimeoutError; match them by name
+        # rather than importing every client library here.
+        if any(c.__name__ in ("TimeoutException", "Timeout", "GetTimeoutError") for c in type(seen).__mro__):
+            return True
+        seen = seen.__cause__
+    return False
+
+
+class TransientError(RuntimeError):
+    """A work item hit a resource failure (see :func:`is_transient`): its shard fails and is retried."""
+
+
 def error_of(key: str, e: Exception) -> ItemError:
-    """The ``errors`` entry of an exception raised while processing item ``key``."""
+    """The ``errors`` entry of an exception raised while processing item ``key``.
+
+    Raises :class:`TransientError` (from ``e``) for a resource failure: that is no property of the
+    item, so it must fail the shard instead of being recorded as the item's error.
+    """
+    if is_transient(e):
+        raise TransientError(f"{key}: {type(e).__name__}: {e}") from e
     if isinstance(e, RowError):
         return ItemError(key, e.kind, str(e))
     return ItemError(key, type(e).__name__, f"{type(e).__name__}: {e}"[:2000])

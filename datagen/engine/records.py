@@ -3,7 +3,9 @@
 Every finished shard, and every table-stage run, is recorded in ``stage_runs`` with an
 ``input_key`` (the planner's fingerprint of what it was computed from). Per-item failures become
 ``errors`` rows and the shard goes on; an exception outside an item fails the shard, which is
-recorded as failed while the other shards finish.
+recorded as failed while the other shards finish. A resource failure inside an item (MemoryError,
+disk full, a timeout: :func:`datagen.engine.contract.is_transient`) is no property of the item: it
+fails the shard too, so a rerun retries it instead of skipping a shard finished without its rows.
 
 Part files are named ``<stage>-<shard>.parquet`` and overwritten by a rerun, so a killed run
 followed by a rerun leaves exactly the rows of an uninterrupted run.
@@ -22,7 +24,7 @@ import traceback
 from dataclasses import dataclass
 from typing import Any
 
-from datagen.engine.contract import TABLE_SHARD, ShardStage, error_of, get_stage
+from datagen.engine.contract import TABLE_SHARD, ShardStage, error_of, get_stage, is_transient
 from datagen.store import Workspace, shard_part_name
 from schemas import ErrorRow, Row, StageRunRow, rows_to_table
 
@@ -73,6 +75,8 @@ def execute_shard(ws_root: str, stage_name: str, shard: int, overrides: list[str
             try:
                 out = stage.process_group(group, config)
             except Exception as e:  # noqa: BLE001 - a group's failure must not stop its shard
+                # ... unless it is a resource failure (out of memory, disk full, a timeout): error_of
+                # raises TransientError then, and the shard fails instead of finishing without the row.
                 errors.append(_error_row(stage_name, shard, error_of(key, e)))
                 continue
             errors.extend(_error_row(stage_name, shard, err) for err in out.errors)
@@ -90,7 +94,12 @@ def execute_shard(ws_root: str, stage_name: str, shard: int, overrides: list[str
     except Exception as e:  # noqa: BLE001 - a crashed shard is recorded, the others go on
         seconds = time.perf_counter() - t0
         msg = short_exception(e, with_trace=True)
-        record_run(ws, stage_name, shard, "failed", input_key, 0, 0, seconds, msg)
+        if is_transient(e):
+            msg = f"transient failure, the shard is not finished (rerun to retry it): {msg}"[:2000]
+        try:
+            record_run(ws, stage_name, shard, "failed", input_key, 0, 0, seconds, msg)
+        except OSError:
+            pass  # e.g. the disk is still full: without a record the shard is missing, which also reruns it
         return ShardOutcome(stage_name, shard, False, 0, 0, seconds, msg)
 
 

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import threading
+import time
 from collections.abc import Iterator
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
@@ -13,11 +15,32 @@ from datagen.engine.executors.base import Tracker, progress_bar
 from datagen.engine.records import ShardOutcome, execute_shard, record_run
 from datagen.store import Workspace
 
+# How often a worker checks that the process that started it is still there (seconds).
+PARENT_POLL_S = 0.25
 
-def _worker_init() -> None:
+
+def _worker_init(parent_pid: int) -> None:
     # One BLAS thread per worker: the pool already uses every core.
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
+    threading.Thread(target=_exit_with_parent, args=(parent_pid,), name="datagen-parent-watch",
+                     daemon=True).start()
+
+
+def _exit_with_parent(parent_pid: int) -> None:
+    """Exit this worker as soon as its parent is gone.
+
+    A parent killed with SIGKILL (``kill -9``, the OOM killer) cannot shut its pool down: its workers
+    would wait on the task queue forever (each holding a loaded model), and the resource tracker with
+    them, since they keep its pipe open. An orphan is re-parented (to init or a subreaper), so a
+    changed ``getppid()`` means the parent died. The shard in progress is abandoned: its part was
+    being written under ``ws/tmp`` and is never renamed into place, and without a run record the
+    next run redoes it.
+    """
+    while True:
+        time.sleep(PARENT_POLL_S)
+        if os.getppid() != parent_pid:
+            os._exit(1)
 
 
 class LocalExecutor:
@@ -30,7 +53,7 @@ class LocalExecutor:
         if self._pool is None:
             # spawn, not fork: the parent may hold DuckDB/BLAS threads that fork would copy mid-state.
             self._pool = ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn"),
-                                             initializer=_worker_init)
+                                             initializer=_worker_init, initargs=(os.getpid(),))
         return self._pool
 
     def map_shards(self, stage: type[Stage], jobs: list[tuple[int, str]], overrides: list[str],
