@@ -443,7 +443,7 @@ def priors_estimate(
     ws = _open(workspace)
     report = estimate_priors(ws, _config(ws, set_), offline=offline, progress=True, force=force)
     for line in report.lines:
-        console.print(line)
+        console.print(line, markup=False, highlight=False)  # lines name [llm]
     ws.refresh_catalog()
     if report.failed:
         err_console.print(f"{len(report.failed)} categories failed; see datagen sql \"SELECT * FROM errors "

@@ -17,7 +17,14 @@ top of a bare HTTP call, so that stages never re-implement it:
 exhausted), ``http_status`` (non-retryable 4xx, or 429 / 5xx after the last retry), ``bad_response``
 (HTTP 200 whose body is not a chat completion), ``empty_reply``, ``refusal`` (the model declined),
 ``invalid_output`` (still malformed / schema-invalid after the re-asks), ``internal`` (a bug, caught in
-``chat_many`` so the rest of the batch finishes).
+``chat_many`` so the rest of the batch finishes), ``not_sent`` (the circuit breaker was open).
+
+Circuit breaker: an endpoint that never answers would otherwise cost every request its full
+``timeout_s`` x (``max_retries`` + 1) plus backoffs (minutes for a dozen categories, days for 13.5K).
+After ``breaker_failures`` consecutive attempts that ended in a timeout or a connection error (any
+HTTP response, even a 5xx, resets the count), the breaker opens for the client's lifetime: attempts
+already on the wire finish, retries stop (the request keeps its timeout / connection kind) and every
+request not yet sent comes back at once as ``not_sent``. ``stats.breaker`` says why it opened.
 """
 
 from __future__ import annotations
@@ -328,6 +335,8 @@ class ClientStats:
     retries: int = 0
     reasks: int = 0
     errors: int = 0
+    not_sent: int = 0
+    breaker: str | None = None  # why the circuit breaker opened; None while closed
     misses: list[str] = field(default_factory=list)
     miss_keys: list[str] = field(default_factory=list)
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False, compare=False)
@@ -378,6 +387,37 @@ class TokenBucket:
         if wait > 0:
             time.sleep(wait)
         return wait
+
+
+class CircuitBreaker:
+    """Counts consecutive transport failures (timeouts, connection errors) across all threads; opens
+    at ``threshold`` (0 = never) and stays open. Thread-safe."""
+
+    def __init__(self, threshold: int, url: str) -> None:
+        self.threshold = int(threshold)
+        self.url = url
+        self._consecutive = 0
+        self._reason: str | None = None
+        self._lock = threading.Lock()
+
+    @property
+    def reason(self) -> str | None:
+        """Why the breaker opened (None while closed)."""
+        return self._reason
+
+    def success(self) -> None:
+        """An attempt got an HTTP response: the endpoint is reachable."""
+        with self._lock:
+            self._consecutive = 0
+
+    def failure(self, kind: str, error: str) -> str | None:
+        """An attempt ended in a timeout or a connection error; returns why the breaker is open, if it is."""
+        with self._lock:
+            self._consecutive += 1
+            if self._reason is None and self.threshold and self._consecutive >= self.threshold:
+                self._reason = (f"{self._consecutive} consecutive connection failures or timeouts from {self.url} "
+                                f"(last: {kind}: {error})")
+            return self._reason
 
 
 # --------------------------------------------------------------------------------------------------
@@ -501,6 +541,7 @@ class LLMClient:
         self._slots = threading.BoundedSemaphore(config.max_concurrency)
         self._bucket = TokenBucket(config.requests_per_minute / 60.0)
         self._rng = random.Random()
+        self._breaker = CircuitBreaker(config.breaker_failures, self._url)
 
     # -- lifecycle ---------------------------------------------------------------------------------
 
@@ -623,7 +664,7 @@ class LLMClient:
             reply = self._post(body)
             attempts += reply.attempts
             if reply.error_kind is not None:
-                self.stats.add(errors=1)
+                self.stats.add(errors=1, not_sent=int(reply.error_kind == "not_sent"))
                 return self._fail(p, reply.error_kind, reply.error or "", content, attempts)
             content = reply.content
             if schema is None:
@@ -683,10 +724,16 @@ class LLMClient:
     def _post(self, body: dict) -> _Reply:
         """Send one body, retrying transient failures; returns the reply content or the final error."""
         attempts = 0
+        kind = error = ""
         while True:
+            if (stopped := self._stopped(attempts, kind, error)) is not None:
+                return stopped
             self._bucket.acquire()
             retry_after: float | None = None
             with self._slots:
+                # Checked again: waiting for a slot can outlast the failures that open the breaker.
+                if (stopped := self._stopped(attempts, kind, error)) is not None:
+                    return stopped
                 attempts += 1
                 self.stats.add(sent=1)
                 try:
@@ -694,9 +741,12 @@ class LLMClient:
                 except httpx.TimeoutException as exc:
                     kind = "timeout"
                     error = f"timed out after {self.config.timeout_s}s ({type(exc).__name__})"
+                    self._breaker_failure(kind, error)
                 except httpx.TransportError as exc:
                     kind, error = "connection", f"{type(exc).__name__}: {exc}"
+                    self._breaker_failure(kind, error)
                 else:
+                    self._breaker.success()
                     status = response.status_code
                     if 200 <= status < 300:
                         return self._parse_completion(response, attempts)
@@ -711,6 +761,22 @@ class LLMClient:
             self.stats.add(retries=1)
             # Sleep without holding a concurrency slot so other requests keep the endpoint busy.
             time.sleep(self._backoff_s(retries_done, retry_after))
+
+    def _breaker_failure(self, kind: str, error: str) -> None:
+        reason = self._breaker.failure(kind, error)
+        if reason is not None:
+            with self.stats._lock:
+                self.stats.breaker = reason
+
+    def _stopped(self, attempts: int, kind: str, error: str) -> _Reply | None:
+        """The reply of a request the open circuit breaker stops (None while it is closed): ``not_sent``
+        before its first attempt, its last failure's kind once it had one (no more retries)."""
+        reason = self._breaker.reason
+        if reason is None:
+            return None
+        if attempts == 0:
+            return _Reply(None, 0, "not_sent", f"not sent: the circuit breaker opened after {reason}")
+        return _Reply(None, attempts, kind, f"{error} (retries stopped: the circuit breaker opened after {reason})")
 
     @staticmethod
     def _parse_completion(response: httpx.Response, attempts: int) -> _Reply:

@@ -49,6 +49,11 @@ class LLMEndpointConfig(Section):
     max_reasks: int = Field(
         2, ge=0, description="re-asks after a malformed or schema-invalid structured reply"
     )
+    breaker_failures: int = Field(
+        10, ge=0,
+        description="circuit breaker: after this many consecutive connection failures or timeouts, stop "
+        "the batch and record the requests not yet sent as not_sent; 0 = never stop",
+    )
 
 
 def llm_defaults() -> LLMEndpointConfig:

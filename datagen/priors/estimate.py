@@ -10,7 +10,8 @@ re-asks on a malformed or invalid reply and retries 429 / 5xx. Replies are cache
 
 A category whose request fails keeps no LLM prior and gets an ``errors`` row (stage ``priors``,
 key = category_id, kind = the client's error kind, e.g. ``invalid_output``, ``http_status``,
-``cache_miss``). The errors part holds the failures of the latest estimate.
+``cache_miss``, ``not_sent`` once the client's circuit breaker stopped the batch because the endpoint
+does not answer). The errors part holds the failures of the latest estimate.
 """
 
 from __future__ import annotations
@@ -84,6 +85,8 @@ class PriorsReport:
     reasks: int = 0
     failed: dict[str, str] = field(default_factory=dict)
     misses: list[str] = field(default_factory=list)
+    not_sent: int = 0
+    breaker: str | None = None  # why the client's circuit breaker opened (the endpoint is down)
 
     @property
     def ok(self) -> bool:
@@ -103,6 +106,10 @@ class PriorsReport:
                 kinds[k] = kinds.get(k, 0) + 1
             out.append(f"{len(self.failed)} failed (" + ", ".join(f"{k} {n}" for k, n in sorted(kinds.items()))
                        + "); see `datagen sql \"SELECT * FROM errors WHERE stage = 'priors'\"`")
+        if self.breaker:
+            out.append(f"stopped: the circuit breaker opened after {self.breaker}; {self.not_sent} requests not "
+                       "sent. Check [llm] base_url and that the server is up, then rerun (answered categories "
+                       "are cached)")
         if self.misses:
             shown = ", ".join(self.misses[:10]) + (" ..." if len(self.misses) > 10 else "")
             out.append(f"offline: {len(self.misses)} not in the cache: {shown}")
@@ -192,6 +199,7 @@ def estimate_priors(
             stats = client.stats
             report.sent, report.retries, report.reasks = stats.sent, stats.retries, stats.reasks
             report.misses = list(stats.misses)
+            report.not_sent, report.breaker = stats.not_sent, stats.breaker
         stamp = now_iso()
         for cat, res in zip(todo, results, strict=True):
             if res.ok and res.value is not None:

@@ -32,6 +32,12 @@ def gather_priors(ws: Workspace, config: Config) -> TableOutcome:
         report = estimate_priors(ws, config, offline=cfg.offline, progress=False)
         errors = len(report.failed)
         lines += report.lines
+        if report.breaker:
+            # The endpoint is down: fail the stage (exit 1, a rerun asks again) rather than finish it
+            # with every category's prior missing. What was answered is stored and cached already.
+            raise RuntimeError(f"LLM endpoint unreachable: {report.not_sent} of {len(report.requested)} prior "
+                               f"requests not sent, the circuit breaker opened after {report.breaker}; check "
+                               "[llm] base_url and rerun")
     eff = effective_priors(ws, config)
     vocab = {c.category_id for c in vocabulary(ws)}
     by_cat = dict(zip(eff["category_id"].to_pylist(), eff["origin"].to_pylist(), strict=True))
