@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -15,7 +17,7 @@ from rich.table import Table
 from datagen import __version__
 from datagen.config import Config, ConfigError
 from datagen.console import make_console
-from datagen.outcome import EXIT_USAGE
+from datagen.outcome import EXIT_BUSY, EXIT_USAGE
 from datagen.store import Workspace, WorkspaceError
 
 app = typer.Typer(help="Lift 2D detection annotations into verified 3D boxes.", no_args_is_help=True,
@@ -47,6 +49,8 @@ SetOpt = Annotated[
     typer.Option("--set", help="override a config value for this run: section.key=value (repeatable)"),
 ]
 JsonOpt = Annotated[bool, typer.Option("--json", help="print JSON instead of a table")]
+WaitOpt = Annotated[bool, typer.Option("--wait", help="wait for the workspace lock when another command holds it "
+                                                     "(default: exit 3)")]
 
 
 def _fail(msg: str, code: int = EXIT_USAGE) -> None:
@@ -60,6 +64,23 @@ def _open(workspace: Path | None) -> Workspace:
     except WorkspaceError as e:
         _fail(str(e))
     raise AssertionError
+
+
+@contextmanager
+def _locked(ws: Workspace, wait: bool) -> Iterator[None]:
+    """Hold the workspace lock for a writing command (datagen.lock): exit 3 when another process holds
+    it, or with --wait say who and wait."""
+    from datagen.lock import WorkspaceBusy, workspace_lock
+
+    def waiting(holder) -> None:
+        err_console.print(f"waiting for the workspace lock: {holder.describe()} holds it", markup=False,
+                          highlight=False)
+
+    try:
+        with workspace_lock(ws, wait=wait, on_wait=waiting):
+            yield
+    except WorkspaceBusy as e:
+        _fail(str(e), EXIT_BUSY)
 
 
 def _config(ws: Workspace, set_: list[str] | None) -> Config:
@@ -225,6 +246,7 @@ def run(
     plan_only: Annotated[bool, typer.Option("--plan", help="print the stages that would run and why; run none")]
     = False,
     as_json: JsonOpt = False,
+    wait: WaitOpt = False,
 ) -> None:
     """Run pipeline stages; finished shards with the same config are skipped.
 
@@ -252,7 +274,8 @@ def run(
     if plan_only:
         _print_plan(ws, names, set_, targets if force else [], as_json)
         return
-    _run(ws, names, set_, targets if force else [], executor, workers, ray_address)
+    with _locked(ws, wait):
+        _run(ws, names, set_, targets if force else [], executor, workers, ray_address)
 
 
 def _print_plan(ws: Workspace, names: list[str], set_, force_stages, as_json: bool) -> None:
@@ -278,6 +301,7 @@ def filter_(
     set_: SetOpt = None,
     executor: ExecutorOpt = None,
     workers: WorkersOpt = None,
+    wait: WaitOpt = False,
 ) -> None:
     """Aliases for the filter stages.
 
@@ -293,7 +317,8 @@ def filter_(
         names = upstream_closure(targets)
     except KeyError as e:
         _fail(str(e.args[0]))
-    _run(ws, names, set_, targets if force else [], executor, workers, None)
+    with _locked(ws, wait):
+        _run(ws, names, set_, targets if force else [], executor, workers, None)
 
 
 @app.command()
@@ -303,6 +328,7 @@ def status(workspace: WorkspaceOpt = None, set_: SetOpt = None, as_json: JsonOpt
     Example: datagen status -w ws --set translate.grid_steps=7
     """
     from datagen.engine.runner import stage_status
+    from datagen.lock import current_holder
 
     ws = _open(workspace)
     _config(ws, set_)
@@ -311,6 +337,9 @@ def status(workspace: WorkspaceOpt = None, set_: SetOpt = None, as_json: JsonOpt
         print(json.dumps(rows))
     else:
         print_rows(rows, title=f"workspace {ws.root}")
+    if (holder := current_holder(ws)) is not None:  # no lock taken: status is a read
+        err_console.print(f"busy: {holder.describe()} holds the workspace lock; these figures may change",
+                          markup=False, highlight=False)
 
 
 @backends_app.command("list")
@@ -378,6 +407,7 @@ def ingest_coco_cmd(
     workspace: WorkspaceOpt = None,
     set_: SetOpt = None,
     as_json: JsonOpt = False,
+    wait: WaitOpt = False,
 ) -> None:
     """Ingest a COCO-format file (COCO, LVIS, Objects365, V3Det or any other source), streaming.
 
@@ -387,12 +417,13 @@ def ingest_coco_cmd(
 
     ws = _open(workspace)
     config = _config(ws, set_)
-    try:
-        report = ingest_coco(ws, annotations, images, source=source, split=split, no_masks=no_masks,
-                             config=config, progress=True)
-    except (IngestFormatError, FileNotFoundError, ValueError) as e:
-        _fail(str(e))
-    ws.refresh_catalog()
+    with _locked(ws, wait):
+        try:
+            report = ingest_coco(ws, annotations, images, source=source, split=split, no_masks=no_masks,
+                                 config=config, progress=True)
+        except (IngestFormatError, FileNotFoundError, ValueError) as e:
+            _fail(str(e))
+        ws.refresh_catalog()
     _ingest_done(report, as_json)
 
 
@@ -408,6 +439,7 @@ def ingest_omni3d_cmd(
     workspace: WorkspaceOpt = None,
     set_: SetOpt = None,
     as_json: JsonOpt = False,
+    wait: WaitOpt = False,
 ) -> None:
     """Ingest an Omni3D-format file; its 3D boxes become ground truth for evaluation.
 
@@ -417,12 +449,13 @@ def ingest_omni3d_cmd(
 
     ws = _open(workspace)
     config = _config(ws, set_)
-    try:
-        report = ingest_omni3d(ws, annotations, images, depth_dir=depth, depth_scale=depth_scale, source=source,
-                               split=split, config=config, no_masks=no_masks, progress=True)
-    except (IngestFormatError, FileNotFoundError, ValueError) as e:
-        _fail(str(e))
-    ws.refresh_catalog()
+    with _locked(ws, wait):
+        try:
+            report = ingest_omni3d(ws, annotations, images, depth_dir=depth, depth_scale=depth_scale,
+                                   source=source, split=split, config=config, no_masks=no_masks, progress=True)
+        except (IngestFormatError, FileNotFoundError, ValueError) as e:
+            _fail(str(e))
+        ws.refresh_catalog()
     _ingest_done(report, as_json)
 
 
@@ -433,6 +466,7 @@ def priors_estimate(
     set_: SetOpt = None,
     offline: Annotated[bool, typer.Option("--offline", help="answer from the cache only; list misses")] = False,
     force: Annotated[bool, typer.Option("--force", help="ask again for every category without a user prior")] = False,
+    wait: WaitOpt = False,
 ) -> None:
     """Ask the [llm] endpoint (GPT-4.1-mini, temperature 0) for each category's size ranges.
 
@@ -441,10 +475,12 @@ def priors_estimate(
     from datagen.priors import estimate_priors
 
     ws = _open(workspace)
-    report = estimate_priors(ws, _config(ws, set_), offline=offline, progress=True, force=force)
+    config = _config(ws, set_)
+    with _locked(ws, wait):
+        report = estimate_priors(ws, config, offline=offline, progress=True, force=force)
+        ws.refresh_catalog()
     for line in report.lines:
         console.print(line, markup=False, highlight=False)  # lines name [llm]
-    ws.refresh_catalog()
     if report.failed:
         err_console.print(f"{len(report.failed)} categories failed; see datagen sql \"SELECT * FROM errors "
                           "WHERE stage = 'priors'\"")
@@ -457,6 +493,7 @@ def priors_import(
     builtin: Annotated[bool, typer.Option("--builtin", help="load the builtin priors (priors.builtin_file)")] = False,
     workspace: WorkspaceOpt = None,
     set_: SetOpt = None,
+    wait: WaitOpt = False,
 ) -> None:
     """Import user priors (they win over LLM and builtin ones), or the builtin file.
 
@@ -466,13 +503,14 @@ def priors_import(
 
     ws = _open(workspace)
     config = _config(ws, set_)
-    try:
-        if not (builtin or file):
-            _fail("give FILE or --builtin")
-        n = load_builtin_priors(ws, config) if builtin else import_priors(ws, file)
-    except (PriorsFileError, FileNotFoundError) as e:
-        _fail(str(e))
-    ws.refresh_catalog()
+    if not (builtin or file):
+        _fail("give FILE or --builtin")
+    with _locked(ws, wait):
+        try:
+            n = load_builtin_priors(ws, config) if builtin else import_priors(ws, file)
+        except (PriorsFileError, FileNotFoundError) as e:
+            _fail(str(e))
+        ws.refresh_catalog()
     console.print(f"imported {n} priors")
 
 
@@ -572,6 +610,7 @@ def export(
     executor: ExecutorOpt = None,
     workers: WorkersOpt = None,
     as_json: JsonOpt = False,
+    wait: WaitOpt = False,
 ) -> None:
     """Export the selected boxes of one split (Omni3D JSON + depth/{split}/*.npz in mm, Parquet, or predictions).
 
@@ -589,11 +628,14 @@ def export(
     if fmt not in FORMATS:
         _fail(f"unknown format {fmt!r}; choose one of {', '.join(FORMATS)}")
     _config(ws, set_)
-    _ensure(ws, "export", export_needs(split, fmt), set_, executor, workers)
-    try:
-        rep = export_split(ws, split, out, fmt=fmt, copy_images=copy_images, depth=not no_depth, progress=True)
-    except ExportError as e:
-        _fail(str(e))
+    # Held through the export too: a run that rewrote the selection mid-export would mix two versions.
+    with _locked(ws, wait):
+        _ensure(ws, "export", export_needs(split, fmt), set_, executor, workers)
+        try:
+            rep = export_split(ws, split, out, fmt=fmt, copy_images=copy_images, depth=not no_depth,
+                               progress=True)
+        except ExportError as e:
+            _fail(str(e))
     d = {"split": rep.split, "images": rep.images, "annotations": rep.annotations, "valid3D": rep.valid,
          "ignored": rep.ignored, "depth_maps": rep.depth_maps, "files": rep.files}
     if as_json:
@@ -611,6 +653,7 @@ def sample(
     set_: SetOpt = None,
     executor: ExecutorOpt = None,
     workers: WorkersOpt = None,
+    wait: WaitOpt = False,
 ) -> None:
     """Three-phase balanced val/test sampling (set cover, balanced fill, patching); prints achieved vs target.
 
@@ -629,14 +672,15 @@ def sample(
     unknown = [s for s in split if not hasattr(config["sample"], f"{s}_images")]
     if unknown:
         _fail(f"unknown split {unknown[0]!r}: sample has budgets for val and test only")
-    _ensure(ws, "sample", ["select"], set_, executor, workers)
-    t0 = time.perf_counter()
-    try:
-        report = sample_splits(ws, config, splits=tuple(split), progress=True)
-    except (ValueError, ConfigError) as e:
-        _fail(str(e))
-    record_table_stage(ws, "sample", set_, sum(s.n_images for s in report.splits), time.perf_counter() - t0)
-    ws.refresh_catalog()
+    with _locked(ws, wait):
+        _ensure(ws, "sample", ["select"], set_, executor, workers)
+        t0 = time.perf_counter()
+        try:
+            report = sample_splits(ws, config, splits=tuple(split), progress=True)
+        except (ValueError, ConfigError) as e:
+            _fail(str(e))
+        record_table_stage(ws, "sample", set_, sum(s.n_images for s in report.splits), time.perf_counter() - t0)
+        ws.refresh_catalog()
     console.print(report.format_report(), highlight=False, markup=False)
 
 
@@ -743,11 +787,13 @@ def demo(
 
 
 def main() -> None:  # pragma: no cover
+    from datagen.lock import WorkspaceBusy
+
     try:
         app()
     except (WorkspaceError, ConfigError) as e:
         err_console.print(f"[red]error:[/red] {escape(str(e))}", highlight=False)
-        sys.exit(EXIT_USAGE)
+        sys.exit(EXIT_BUSY if isinstance(e, WorkspaceBusy) else EXIT_USAGE)
 
 
 if __name__ == "__main__":  # pragma: no cover

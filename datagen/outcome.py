@@ -5,7 +5,7 @@
 | 0 | success: row-level errors are allowed (counted in the summary); a stage with nothing to do is fine |
 | 1 | a shard failed, or a stage (or an ingest) wrote 0 rows and recorded errors: it produced nothing but errors |
 | 2 | usage or configuration error (bad option, unknown stage, invalid `--set`, not a workspace) |
-| 3 | the workspace is busy (another process holds its lock; reserved for the workspace lock) |
+| 3 | the workspace is busy: another process holds its lock (`datagen.lock`); `--wait` waits instead |
 
 :func:`run_outcome` and :func:`ingest_outcome` turn a finished ``RunReport`` / ``IngestReport``
 into (code, lines); on code 1 the lines name the top error kinds with their counts, an example
@@ -26,7 +26,7 @@ if TYPE_CHECKING:  # imported for types only: the CLI imports the exit codes bef
 EXIT_OK = 0
 EXIT_FAILED = 1
 EXIT_USAGE = 2
-EXIT_BUSY = 3  # reserved for the workspace lock; nothing returns it yet
+EXIT_BUSY = 3  # another process holds the workspace lock (datagen.lock)
 
 TOP_KINDS = 5
 # Kinds that only follow from another error (listed after the causes, whatever their counts).

@@ -17,6 +17,7 @@ from datagen.engine.executors import EXECUTORS, make_executor
 from datagen.engine.graph import upstream
 from datagen.engine.planner import Planner, pipeline_order
 from datagen.engine.records import record_run, short_exception
+from datagen.lock import workspace_lock
 from datagen.store import Workspace
 
 
@@ -57,13 +58,20 @@ def run_stages(
     """Run the named stages (already in dependency order), each only where it is not done.
 
     ``force`` names the stages whose shards are redone even when done. A stage whose upstream
-    failed on a shard skips that shard (it stays missing and is run next time).
+    failed on a shard skips that shard (it stays missing and is run next time). Holds the workspace
+    lock (:mod:`datagen.lock`): raises ``WorkspaceBusy`` when another process holds it (wrap the call
+    in ``workspace_lock(ws, wait=True)`` to wait instead).
     """
     overrides = list(overrides or [])
     config = ws.config(overrides)
     if (kind := executor or config.workspace.executor) not in EXECUTORS:  # before any stage, not at first use
         raise ValueError(f"unknown executor {kind!r}: use {' or '.join(EXECUTORS)}")
-    force = set(force)
+    with workspace_lock(ws):
+        return _run_stages(ws, stages, overrides, config, set(force), executor, workers, ray_address, progress)
+
+
+def _run_stages(ws: Workspace, stages: list[str], overrides: list[str], config, force: set[str],
+                executor: str | None, workers: int | None, ray_address: str | None, progress: bool) -> RunReport:
     reports: list[StageReport] = []
     failed_shards: dict[str, set[int]] = {}
     ex = None

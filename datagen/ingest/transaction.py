@@ -10,18 +10,20 @@ Commit protocol:
    source new to the workspace: ``ingest-<batch>.parquet``);
 4. write the IngestBatchRow last: it is the commit marker.
 A crash before step 4 leaves parts of a batch with no IngestBatchRow; the next ingest removes them
-(``recover``) before it starts. Ingests of one workspace are serialised by a file lock.
+(``recover``) before it starts. An ingest holds the workspace lock (:mod:`datagen.lock`, waiting
+for it when another ingest or a run holds it), so ingests of one workspace are serialised and never
+overlap a run.
 """
 
 from __future__ import annotations
 
 import datetime as dt
-import fcntl
 import os
 import re
 import shutil
 import uuid
 from collections.abc import Iterable
+from contextlib import AbstractContextManager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -32,6 +34,7 @@ import pyarrow.parquet as pq
 
 from datagen.config import Config
 from datagen.ingest.sources import assign_dataset_id
+from datagen.lock import workspace_lock
 from datagen.store import TABLES, Workspace
 from schemas import (
     AnnotationRow,
@@ -213,7 +216,7 @@ class Transaction:
         self.batch = new_batch_id()
         self.dir = ws.tmp_dir / f"ingest-{self.batch}"
         self._parts: dict[str, int] = {}
-        self._lock_fd: int | None = None
+        self._lock: AbstractContextManager[None] | None = None
         self._errors: list[tuple[str, str, str]] = []
         self.flush_rows = int(config["ingest"].flush_rows)
         # Records of the file read by the image and annotation passes (good and bad alike).
@@ -221,19 +224,25 @@ class Transaction:
 
     def __enter__(self) -> Transaction:
         self.ws.tmp_dir.mkdir(parents=True, exist_ok=True)
-        # The lock is held on the tmp folder itself, so a failed ingest leaves tmp/ empty.
-        self._lock_fd = os.open(self.ws.tmp_dir, os.O_RDONLY)
-        fcntl.flock(self._lock_fd, fcntl.LOCK_EX)
-        recover(self.ws)
-        self.dir.mkdir(parents=True)
+        lock = workspace_lock(self.ws, f"ingest {self.kind} {self.file} --source {self.source}", wait=True)
+        lock.__enter__()
+        self._lock = lock
+        try:
+            recover(self.ws)
+            self.dir.mkdir(parents=True)
+        except BaseException:
+            self._release()
+            raise
         return self
 
     def __exit__(self, *exc: object) -> None:
         shutil.rmtree(self.dir, ignore_errors=True)
-        if self._lock_fd is not None:
-            fcntl.flock(self._lock_fd, fcntl.LOCK_UN)
-            os.close(self._lock_fd)
-            self._lock_fd = None
+        self._release()
+
+    def _release(self) -> None:
+        if self._lock is not None:
+            lock, self._lock = self._lock, None
+            lock.__exit__(None, None, None)
 
     # -- staging --------------------------------------------------------------------------------
     def stage(self, name: str, table: pa.Table) -> None:
