@@ -17,7 +17,7 @@ from rich.table import Table
 from datagen import __version__
 from datagen.config import Config, ConfigError
 from datagen.console import make_console
-from datagen.outcome import EXIT_BUSY, EXIT_USAGE
+from datagen.outcome import EXIT_BUSY, EXIT_FAILED, EXIT_USAGE
 from datagen.store import Workspace, WorkspaceError
 
 app = typer.Typer(help="Lift 2D detection annotations into verified 3D boxes.", no_args_is_help=True,
@@ -167,7 +167,7 @@ def sql(query: str, workspace: WorkspaceOpt = None, as_json: JsonOpt = False) ->
     try:
         result = ws.query(query)
     except duckdb.Error as e:
-        _fail(f"query failed: {e}")
+        _fail(f"query failed: {e}{_damage_hint(str(e))}")
     rows = result.to_pylist()
     if as_json:
         print(json.dumps(rows, default=str))
@@ -180,6 +180,7 @@ def _run(ws: Workspace, stages: list[str], set_, force_stages, executor, workers
          out: Console | None = None, refused: str | None = None):
     """Run stages, print the summary (to ``out``), and exit with the run's code when it is not 0
     (datagen.outcome: a failed shard, or a stage that wrote nothing but errors), after ``refused``."""
+    from datagen.engine.damage import DamagedWorkspaceError
     from datagen.engine.runner import run_stages
     from datagen.outcome import empty_stages, error_kinds, run_outcome
 
@@ -189,6 +190,8 @@ def _run(ws: Workspace, stages: list[str], set_, force_stages, executor, workers
                             ray_address=ray_address, progress=progress)
     except (ConfigError, KeyError, ValueError) as e:
         _fail(str(e.args[0]) if isinstance(e, KeyError) else str(e))
+    except DamagedWorkspaceError as e:
+        _fail(str(e), EXIT_FAILED)
     rows = [
         {"stage": s.stage, "kind": s.kind, "run": s.shards_run, "skipped": s.shards_skipped,
          "failed": s.shards_failed, "rows": s.rows, "errors": s.errors, "seconds": round(s.seconds, 2)}
@@ -337,9 +340,104 @@ def status(workspace: WorkspaceOpt = None, set_: SetOpt = None, as_json: JsonOpt
         print(json.dumps(rows))
     else:
         print_rows(rows, title=f"workspace {ws.root}")
+    _print_damage(ws)
     if (holder := current_holder(ws)) is not None:  # no lock taken: status is a read
         err_console.print(f"busy: {holder.describe()} holds the workspace lock; these figures may change",
                           markup=False, highlight=False)
+
+
+def _print_damage(ws: Workspace) -> None:
+    """The damaged parts the quick check finds (size, Parquet footer), each with the command that fixes it."""
+    from datagen.engine.damage import scan
+
+    for d in scan(ws):
+        if d.owner == "schema":
+            continue  # written again by the next command that opens the table
+        err_console.print(f"corrupt: {d.describe(ws.root)}", markup=False, highlight=False)
+        if d.owner == "stage":
+            fix = (f"`datagen run -w {ws.root} --stage {d.stage}` redoes it (so does `datagen verify -w {ws.root} "
+                   "--repair`)")
+        elif d.owner == "ingest":
+            fix = (f"no stage can recompute ingested rows: `datagen verify -w {ws.root} --repair` sets the batch "
+                   "aside and says which file to ingest again")
+        else:
+            fix = f"`datagen verify -w {ws.root} --repair` sets it aside and says what writes it again"
+        err_console.print(f"  fix: {fix}", markup=False, highlight=False)
+
+
+def _damage_hint(message: str) -> str:
+    from datagen.partsums import damage_hint
+
+    return damage_hint(message)
+
+
+@app.command()
+def verify(
+    workspace: WorkspaceOpt = None,
+    repair: Annotated[bool, typer.Option("--repair", help="repair what can be: redo damaged stage shards, set "
+                                                          "aside what cannot (ingest batches, user priors)")] = False,
+    artifacts: Annotated[bool, typer.Option("--artifacts/--no-artifacts", help="also check every artifact's "
+                                                                               "content hash")] = True,
+    set_: SetOpt = None,
+    executor: ExecutorOpt = None,
+    workers: WorkersOpt = None,
+    wait: WaitOpt = False,
+    as_json: JsonOpt = False,
+) -> None:
+    """Check every table part in full (its sha256 against the one recorded when it was written) and every
+    artifact; exit 0 when clean, 1 when damage was found. --repair (takes the workspace lock) redoes the
+    shards of damaged stage parts, sets aside what no stage can recompute and says what to ingest or
+    import again; it exits 0 when everything was repaired, 1 when something is left for you.
+
+    Example: datagen verify -w ws ; datagen verify -w ws --repair
+    """
+    from datagen.integrity import repair as repair_ws
+    from datagen.integrity import verify as verify_ws
+    from datagen.lock import WorkspaceBusy
+
+    ws = _open(workspace)
+    _config(ws, set_)
+
+    def say(line: str) -> None:
+        err_console.print(line, markup=False, highlight=False)
+
+    if repair:
+        try:
+            rep = repair_ws(ws, set_, executor=executor, workers=workers, progress=True, wait=wait, say=say)
+        except WorkspaceBusy as e:
+            _fail(str(e), EXIT_BUSY)
+    else:
+        rep = verify_ws(ws, artifacts=artifacts)
+    code = (0 if rep.ok else EXIT_FAILED) if repair else (0 if rep.clean else EXIT_FAILED)
+    if as_json:
+        print(json.dumps({
+            "parts": rep.parts, "artifacts": rep.artifacts, "unrecorded": rep.unrecorded,
+            "damage": [{"file": d.rel(ws.root), "problem": d.problem, "owner": d.owner, "stage": d.stage,
+                        "shard": d.shard, "batch": d.batch} for d in rep.damage]
+            + [{"file": rep.rel(a.path), "problem": a.problem, "owner": "artifact", "stage": None, "shard": None,
+                "batch": None} for a in rep.artifact_damage],
+            "actions": rep.actions, "unresolved": rep.unresolved,
+            "quarantine": rep.rel(rep.quarantine) if rep.quarantine else None,
+        }))
+        raise typer.Exit(code)
+    summary = f"checked {rep.parts} table parts and {rep.artifacts} artifacts"
+    if rep.unrecorded and not repair:
+        summary += (f" ({rep.unrecorded} parts have no recorded checksum and were decoded instead; --repair "
+                    "records them)")
+    if rep.clean:
+        console.print(f"{summary}: no damage", markup=False, highlight=False)
+    else:
+        console.print(f"{summary}: {len(rep.damage) + len(rep.artifact_damage)} damaged", markup=False,
+                      highlight=False)
+        for line in rep.lines():
+            console.print(f"  damaged: {line}", markup=False, highlight=False)
+    for line in rep.actions:
+        console.print(f"  repaired: {line}", markup=False, highlight=False)
+    for line in rep.unresolved:
+        err_console.print(f"  to do: {line}", markup=False, highlight=False)
+    if not rep.clean and not repair:
+        err_console.print(f"  fix: `datagen verify -w {ws.root} --repair`", markup=False, highlight=False)
+    raise typer.Exit(code)
 
 
 @backends_app.command("list")
@@ -787,13 +885,26 @@ def demo(
 
 
 def main() -> None:  # pragma: no cover
+    import duckdb
+    import pyarrow as pa
+
+    from datagen.engine.damage import DamagedWorkspaceError
     from datagen.lock import WorkspaceBusy
 
     try:
         app()
     except (WorkspaceError, ConfigError) as e:
         err_console.print(f"[red]error:[/red] {escape(str(e))}", highlight=False)
-        sys.exit(EXIT_BUSY if isinstance(e, WorkspaceBusy) else EXIT_USAGE)
+        code = EXIT_BUSY if isinstance(e, WorkspaceBusy) else EXIT_FAILED if isinstance(e, DamagedWorkspaceError) \
+            else EXIT_USAGE
+        sys.exit(code)
+    except (duckdb.Error, pa.ArrowException, OSError) as e:
+        # A damaged part read by a command that does not plan (stats, show, export's reads): name the file and
+        # the fix instead of a traceback. Anything else is a bug and keeps its traceback.
+        if not (hint := _damage_hint(str(e))):
+            raise
+        err_console.print(f"[red]error:[/red] {escape(str(e))}{escape(hint)}", highlight=False)
+        sys.exit(EXIT_FAILED)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -18,6 +18,8 @@ from collections import Counter
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
+from datagen.partsums import damage_hint
+
 if TYPE_CHECKING:  # imported for types only: the CLI imports the exit codes before anything heavy
     from datagen.engine.runner import RunReport
     from datagen.ingest.report import IngestReport
@@ -129,7 +131,11 @@ def run_outcome(report: RunReport, errors: list[ErrorKind]) -> Outcome:
         code = EXIT_FAILED
         for s in report.stages:
             lines += [f"failed {f}" for f in s.failures[:20]]
-        lines.append("some shards failed; rerun the same command to redo exactly those")
+        hints = [h for s in report.stages for f in s.failures if (h := damage_hint(f))]
+        if hints:  # rerunning alone would fail on the same damaged part again
+            lines.append("some shards failed" + hints[0] + "; then rerun the same command")
+        else:
+            lines.append("some shards failed; rerun the same command to redo exactly those")
     for name in empty_stages(report):
         code = EXIT_FAILED
         s = next(s for s in report.stages if s.stage == name)

@@ -7,9 +7,11 @@ ws/tables/<table>/<writer>-<shard>.parquet
 ws/artifacts/<kind>/...             depth maps and other per-image files
 ```
 Writes are atomic: a part is written under ``ws/tmp/`` and renamed into place, so a killed process
-never leaves a visible partial part. Parts record their schema version; reading a part written
-with another version is a clear error. Internal reads use an in-memory DuckDB connection, so
-worker processes never contend for the catalog file's lock.
+never leaves a visible partial part; its size and sha256 go into ``tables/<table>/_sums/``
+(:mod:`datagen.partsums`), so a part damaged later is found (``datagen status``, ``datagen verify``).
+Parts record their schema version; reading a part written with another version is a clear error.
+Internal reads use an in-memory DuckDB connection, so worker processes never contend for the
+catalog file's lock.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ import duckdb
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from datagen import partsums
 from datagen.config import CONFIG_FILE, Config, load_config, render_toml
 from datagen.plugins import load_plugins
 from datagen.sqltext import sql_str
@@ -110,18 +113,23 @@ class Workspace:
         d.mkdir(parents=True, exist_ok=True)
         schema = arrow_schema(table_model(table))
         empty = d / EMPTY_PART
-        if not empty.exists() or pq.read_schema(empty).metadata != schema.metadata:
+        try:
+            current = pq.read_schema(empty).metadata if empty.exists() else None
+        except (OSError, ValueError):  # damaged: it holds nothing but the schema, so write it again
+            current = None
+        if current != schema.metadata:
             self._write_atomic(empty, schema.empty_table())
         return d
 
-    def write_part(self, table: str, part: str, data: pa.Table) -> Path:
-        """Write one part atomically (temp file + rename). ``data`` must have the table's schema."""
+    def write_part(self, table: str, part: str, data: pa.Table, note: dict | None = None) -> Path:
+        """Write one part atomically (temp file + rename). ``data`` must have the table's schema;
+        ``note`` goes into the part's checksum sidecar (what wrote it)."""
         schema = arrow_schema(table_model(table))
         if not data.schema.equals(schema, check_metadata=False):
             data = data.cast(schema)
         data = data.replace_schema_metadata(schema.metadata)
         d = self.ensure_table(table)
-        return self._write_atomic(d / part, data)
+        return self._write_atomic(d / part, data, note)
 
     def write_part_from_query(self, table: str, part: str, sql: str, con: duckdb.DuckDBPyConnection,
                               fast: bool = False) -> Path:
@@ -156,24 +164,27 @@ class Workspace:
                         if not t.schema.equals(schema, check_metadata=False):
                             t = t.cast(schema)
                         writer.write_table(t.replace_schema_metadata(schema.metadata))
-            os.replace(tmp, d / part)
+            partsums.commit(tmp, d / part)
         finally:
             tmp.unlink(missing_ok=True)
         return d / part
 
-    def _write_atomic(self, path: Path, data: pa.Table) -> Path:
+    def _write_atomic(self, path: Path, data: pa.Table, note: dict | None = None) -> Path:
         self.tmp_dir.mkdir(exist_ok=True)
         tmp = self.tmp_dir / f"{uuid.uuid4().hex}.parquet"
-        pq.write_table(data, tmp, compression="zstd")
-        os.replace(tmp, path)
+        try:
+            pq.write_table(data, tmp, compression="zstd")
+            partsums.commit(tmp, path, note)
+        finally:
+            tmp.unlink(missing_ok=True)  # a write that failed (disk full) leaves nothing in tmp/
         return path
 
     def remove_parts(self, table: str, pattern: str) -> int:
-        """Delete the parts of ``table`` whose file name matches the glob ``pattern``."""
+        """Delete the parts of ``table`` whose file name matches the glob ``pattern`` (and their checksums)."""
         n = 0
         for p in self.table_dir(table).glob(pattern):
-            if p.name != EMPTY_PART:
-                p.unlink()
+            if p.name != EMPTY_PART and p.suffix == ".parquet":
+                partsums.remove(p)
                 n += 1
         return n
 
@@ -204,12 +215,13 @@ class Workspace:
                 )
 
     def connect(self, memory_limit: str | None = None, threads: int = 0,
-                preserve_order: bool = True) -> duckdb.DuckDBPyConnection:
+                preserve_order: bool = True, skip: Iterable[Path] = ()) -> duckdb.DuckDBPyConnection:
         """An in-memory DuckDB connection with a view per table and every derived view.
 
         ``memory_limit`` (e.g. "2GB") bounds it and lets sorts and joins spill to ``ws/tmp/duckdb``;
         ``threads`` 0 = all cores; ``preserve_order=False`` lets writes of results whose row order
-        carries no meaning stream in parallel.
+        carries no meaning stream in parallel. ``skip``: parts the views leave out (damaged ones, so
+        that ``status`` can still count the rest).
         """
         con = duckdb.connect()
         con.execute("SET enable_progress_bar = false")
@@ -222,14 +234,18 @@ class Workspace:
             con.execute(f"SET threads = {int(threads)}")
         if not preserve_order:
             con.execute("SET preserve_insertion_order = false")
-        self._create_views(con, temporary=True)
+        self._create_views(con, temporary=True, skip={Path(p) for p in skip})
         return con
 
-    def _create_views(self, con: duckdb.DuckDBPyConnection, temporary: bool) -> None:
+    def _create_views(self, con: duckdb.DuckDBPyConnection, temporary: bool, skip: set[Path] | None = None) -> None:
         kind = "TEMP VIEW" if temporary else "VIEW"
         for name in TABLES:
             d = self.ensure_table(name)
-            con.execute(f"CREATE OR REPLACE {kind} {name} AS SELECT * FROM read_parquet({sql_str(d / '*.parquet')})")
+            source = sql_str(d / "*.parquet")
+            if skip and any(p.parent == d for p in skip):
+                kept = [f for f in sorted(d.glob("*.parquet")) if f not in skip]  # the schema part at least
+                source = "[" + ", ".join(sql_str(f) for f in kept) + "]"
+            con.execute(f"CREATE OR REPLACE {kind} {name} AS SELECT * FROM read_parquet({source})")
         for view in views_in_order():
             con.execute(f"CREATE OR REPLACE {kind} {view.name} AS {view.text()}")
 
@@ -240,11 +256,19 @@ class Workspace:
         finally:
             con.close()
 
-    def read(self, table: str, where: str | None = None, params: list | None = None) -> pa.Table:
-        """Whole table (or a filtered subset) as Arrow, after checking part versions."""
-        self.check_versions(table)
+    def read(self, table: str, where: str | None = None, params: list | None = None,
+             skip: Iterable[Path] = ()) -> pa.Table:
+        """Whole table (or a filtered subset) as Arrow, after checking part versions; ``skip``: parts
+        left out (damaged ones)."""
+        skip = {Path(p) for p in skip}
         d = self.ensure_table(table)
-        sql = f"SELECT * FROM read_parquet({sql_str(d / '*.parquet')})"
+        if skip:
+            files = [f for f in sorted(d.glob("*.parquet")) if f not in skip]
+            self.check_versions(table, [f for f in files if f.name != EMPTY_PART])
+            sql = "SELECT * FROM read_parquet([" + ", ".join(sql_str(f) for f in files) + "])"
+        else:
+            self.check_versions(table)
+            sql = f"SELECT * FROM read_parquet({sql_str(d / '*.parquet')})"
         if where:
             sql += f" WHERE {where}"
         con = duckdb.connect()

@@ -1,10 +1,17 @@
 """The planner: the expected input key of every (stage, shard), compared with the run records.
 
 A key fingerprints the stage's version, its config section, the keys of the stages it runs after
-and the ingest batches of the shard. A run skips records whose key matches, redoes failed, missing
-and stale ones, and ``--force`` redoes all. Table stages also fingerprint the parts of the tables
-they read (name, size, mtime), so data written outside the engine (imported priors, LLM
+and the ingest batches of the shard. A run skips records whose key matches, redoes failed, missing,
+stale and corrupt ones, and ``--force`` redoes all. Table stages also fingerprint the parts of the
+tables they read (name, size, mtime), so data written outside the engine (imported priors, LLM
 estimates) makes them stale too.
+
+``corrupt``: a part the shard wrote (an output, its ``errors`` or ``stage_runs`` part) is damaged or
+missing (:mod:`datagen.engine.damage`: size against its recorded checksum, Parquet footer), a finished
+shard lacks one of its output parts, or ``datagen verify`` marked its record ``corrupt`` (a checksum
+mismatch, a damaged artifact). Shards downstream of a corrupt one are ``stale``. Damaged parts that no
+stage writes (ingested rows, user priors) make the planner refuse (:class:`DamagedWorkspaceError`),
+unless it is only reporting (``status``): then the views leave those parts out.
 """
 
 from __future__ import annotations
@@ -13,24 +20,55 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any
 
+import duckdb
+import pyarrow as pa
+
 from datagen.config import Config
 from datagen.engine.contract import STAGES, TABLE_SHARD, Stage, get_stage
+from datagen.engine.damage import Damage, DamagedWorkspaceError, scan
 from datagen.engine.graph import upstream, upstream_closure
 from datagen.engine.records import fingerprint
 from datagen.plugins import installed_stage_modules
 from datagen.store import Workspace
 from schemas import TABLES
 
-STATES = ("done", "stale", "failed", "missing")
+STATES = ("done", "stale", "failed", "missing", "corrupt")
+PLANNER_TABLES = ("images", "annotations", "image_sources")  # what the shards and their ingest keys come from
 
 
 class Planner:
     """Computes the expected input key of every (stage, shard) and compares with the records."""
 
-    def __init__(self, ws: Workspace, config: Config):
+    def __init__(self, ws: Workspace, config: Config, report_only: bool = False,
+                 damage: list[Damage] | None = None):
         self.ws = ws
         self.config = config
-        con = ws.connect()
+        self.damage: list[Damage] = list(damage) if damage is not None else scan(ws)
+        self._records: dict[str, dict[int, dict]] | None = None
+        self._parts: dict[str, set[str]] = {}
+        self._affected: dict[str, set[int]] | None = None
+        try:
+            self._load()
+        except (duckdb.Error, pa.ArrowException, OSError):
+            # A part the quick check passed does not read (damaged inside, same size): find it by its
+            # checksum, then plan without it.
+            found = scan(ws, full=True, tables=[*PLANNER_TABLES, "stage_runs"])
+            self.damage += [d for d in found if d.path not in {x.path for x in self.damage}]
+            self._load()
+        blocking = [d for d in self.damage if d.owner in ("ingest", "other")]
+        if blocking and not report_only:
+            raise DamagedWorkspaceError(ws.root, blocking)
+        self._cache: dict[tuple[str, int], str] = {}
+
+    def _load(self) -> None:
+        """The shards and their ingest batches, and every run record, from the parts that are not damaged."""
+        # Views and reads leave damaged parts out (the schema part is written again on open instead).
+        self.skip = {d.path for d in self.damage if d.owner != "schema" and d.path.exists()}
+        self._damaged: dict[str, set[int]] = {}
+        for d in self.damage:
+            if d.owner == "stage" and d.stage is not None and d.shard is not None:
+                self._damaged.setdefault(d.stage, set()).add(d.shard)
+        con = self.ws.connect(skip=self.skip)
         try:
             rows = con.execute(
                 "SELECT shard, list(DISTINCT ingest_batch ORDER BY ingest_batch) FROM ("
@@ -42,7 +80,9 @@ class Planner:
             con.close()
         self.shards: list[int] = [int(r[0]) for r in rows]
         self._ingest_key = {int(r[0]): fingerprint(r[1]) for r in rows}
-        self._cache: dict[tuple[str, int], str] = {}
+        self._records = {}
+        for r in self.ws.read("stage_runs", skip=self.skip).to_pylist():
+            self._records.setdefault(r["stage"], {})[r["shard"]] = r
 
     def config_hash(self, stage: type[Stage]) -> str:
         section = self.config.section_hash(stage.config_section) if stage.config_section else ""
@@ -80,26 +120,79 @@ class Planner:
         return fingerprint([self.key(stage_name, s) for s in self.shards])
 
     def records(self, stage_name: str) -> dict[int, dict]:
-        t = self.ws.read("stage_runs", "stage = ?", [stage_name])
-        return {r["shard"]: r for r in t.to_pylist()}
+        """shard -> the stage's run record (damaged ``stage_runs`` parts are left out: their shards are
+        corrupt)."""
+        return dict((self._records or {}).get(stage_name, {}))
+
+    def _part_names(self, table: str) -> set[str]:
+        if table not in self._parts:
+            self._parts[table] = {p.name for p in self.ws.table_dir(table).glob("*.parquet")}
+        return self._parts[table]
+
+    def corrupt_shards(self, stage_name: str) -> set[int]:
+        """Shards of a stage whose parts are damaged or missing, or whose record says ``corrupt``."""
+        stage = get_stage(stage_name)
+        out = set(self._damaged.get(stage_name, set()))
+        for s, r in self.records(stage_name).items():
+            if r["status"] == "corrupt":
+                out.add(s)
+            elif r["status"] == "ok" and stage.kind == "shard":
+                # execute_shard writes a part of every output table, empty ones too.
+                name = f"{stage_name}-{s:06d}.parquet"
+                if any(name not in self._part_names(m.table_name) for m in stage.outputs):
+                    out.add(s)
+        return out
+
+    def upstream_damage(self) -> dict[str, set[int]]:
+        """stage -> its shards downstream of a corrupt shard (through any number of stages)."""
+        if self._affected is None:
+            order = pipeline_order(self.config)
+            own = {n: self.corrupt_shards(n) for n in order}
+            self._affected = propagate(own, order, self.shards)
+        return self._affected
 
     def shard_states(self, stage_name: str, recs: dict[int, dict] | None = None) -> dict[int, str]:
-        """shard -> done | stale | failed | missing."""
+        """shard -> done | stale | failed | missing | corrupt."""
         stage = get_stage(stage_name)
         recs = self.records(stage_name) if recs is None else recs
         shards = [TABLE_SHARD] if stage.kind == "table" else self.shards
+        corrupt = self.corrupt_shards(stage_name)
         out = {}
         for s in shards:
             r = recs.get(s)
-            if r is None:
-                out[s] = "missing"
-            elif r["status"] != "ok":
+            if r is not None and r["status"] not in ("ok", "corrupt"):
                 out[s] = "failed"
-            elif r["input_key"] != self.key(stage_name, s):
+            elif s in corrupt:
+                out[s] = "corrupt"
+            elif r is None:
+                out[s] = "missing"
+            elif r["input_key"] != self.key(stage_name, s) or s in self.upstream_damage().get(stage_name, ()):
                 out[s] = "stale"
             else:
                 out[s] = "done"
         return out
+
+
+def propagate(own: dict[str, set[int]], order: list[str], shards: list[int]) -> dict[str, set[int]]:
+    """The shards of each stage of ``order`` (dependency order) computed from the shards in ``own``
+    (stage -> shards), directly or through other stages: the same shard of a shard stage, every shard
+    below a table stage, the one run of a table stage. A stage's own shards are not included."""
+    affected: dict[str, set[int]] = {}
+    for n in order:
+        kind = get_stage(n).kind
+        hit: set[int] = set()
+        for u in upstream(n):
+            src = own.get(u, set()) | affected.get(u, set())
+            if not src:
+                continue
+            if kind == "table":
+                hit.add(TABLE_SHARD)
+            elif get_stage(u).kind == "table":
+                hit |= set(shards)
+            else:
+                hit |= src
+        affected[n] = hit
+    return affected
 
 
 def workspace_stages(config: Config | None = None) -> list[str]:

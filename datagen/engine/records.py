@@ -144,3 +144,14 @@ def record_run(
         finished_at=dt.datetime.now(dt.UTC).isoformat(timespec="seconds"), message=message,
     )
     ws.write_part("stage_runs", _part(stage, shard), rows_to_table(StageRunRow, [row]))
+
+
+# Prefix of the input key of a record whose upstream was damaged and redone: no plan matches it, so
+# the shard is stale (datagen.engine.runner.invalidate_downstream).
+INVALIDATED = "invalidated:"
+
+
+def rewrite_record(ws: Workspace, record: dict) -> None:
+    """Write a stage_runs row again (changed status, key or message), in its shard's part."""
+    row = StageRunRow(**{k: record[k] for k in StageRunRow.model_fields if k in record})
+    ws.write_part("stage_runs", _part(row.stage, row.shard), rows_to_table(StageRunRow, [row]))

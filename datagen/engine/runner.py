@@ -15,8 +15,8 @@ from typing import Any
 from datagen.engine.contract import TABLE_SHARD, get_stage
 from datagen.engine.executors import EXECUTORS, make_executor
 from datagen.engine.graph import upstream
-from datagen.engine.planner import Planner, pipeline_order
-from datagen.engine.records import record_run, short_exception
+from datagen.engine.planner import Planner, pipeline_order, propagate
+from datagen.engine.records import INVALIDATED, record_run, rewrite_record, short_exception
 from datagen.lock import workspace_lock
 from datagen.store import Workspace
 
@@ -86,6 +86,11 @@ def _run_stages(ws: Workspace, stages: list[str], overrides: list[str], config, 
             blocked = set().union(*(failed_shards.get(u, set()) for u in ups)) if ups else set()
             if TABLE_SHARD in blocked and cls.kind == "shard":
                 blocked = set(states)  # a failed table stage upstream blocks every shard
+            corrupt = [s for s, st in states.items() if st == "corrupt" and s not in blocked]
+            if corrupt:
+                # Redone from the same inputs, yet what read the damaged part is not trusted either:
+                # mark it stale on disk, so that it reruns even if this run stops before reaching it.
+                invalidate_downstream(ws, planner, name, set(corrupt), pipeline_order(config))
             if cls.kind == "table":
                 todo = [] if (states[TABLE_SHARD] == "done" and name not in force) else [TABLE_SHARD]
                 if blocked and todo:
@@ -141,11 +146,29 @@ def _run_stages(ws: Workspace, stages: list[str], overrides: list[str], config, 
     return RunReport(reports)
 
 
+def invalidate_downstream(ws: Workspace, planner: Planner, stage: str, shards: set[int], order: list[str]) -> int:
+    """Rewrite the finished records of every stage in ``order`` computed from ``shards`` of ``stage``
+    (directly or through other stages) with a key no plan matches, so they are stale. Returns how many."""
+    n = 0
+    affected = propagate({stage: shards}, order, planner.shards)
+    for d, hit in affected.items():
+        if not hit or d == stage:
+            continue
+        for s, r in planner.records(d).items():
+            if s in hit and r["status"] == "ok" and not r["input_key"].startswith(INVALIDATED):
+                note = f"upstream {stage} shard {sorted(shards)[:5]} was corrupt and is redone"
+                rewrite_record(ws, {**r, "input_key": f"{INVALIDATED}{r['input_key']}", "message": note})
+                n += 1
+    return n
+
+
 def stage_status(ws: Workspace, overrides: list[str] | None = None) -> list[dict[str, Any]]:
-    """Per stage: shards done / failed / stale / missing, rows and errors (for `datagen status`)."""
+    """Per stage: shards done / failed / stale / missing / corrupt, rows and errors (for `datagen status`).
+
+    Damaged parts are counted, never a crash: the views leave them out (``workspace_damage`` lists them)."""
     config = ws.config(overrides)
-    planner = Planner(ws, config)
-    con = ws.connect()
+    planner = Planner(ws, config, report_only=True)
+    con = ws.connect(skip=planner.skip)
     try:
         err_counts = dict(con.execute("SELECT stage, count(*) FROM errors GROUP BY stage").fetchall())
     finally:
@@ -154,7 +177,7 @@ def stage_status(ws: Workspace, overrides: list[str] | None = None) -> list[dict
     for name in pipeline_order(config):
         recs = planner.records(name)
         states = planner.shard_states(name, recs)
-        counts = {k: 0 for k in ("done", "failed", "stale", "missing")}
+        counts = {k: 0 for k in ("done", "failed", "stale", "missing", "corrupt")}
         for st in states.values():
             counts[st] += 1
         out.append({

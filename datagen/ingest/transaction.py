@@ -18,7 +18,6 @@ overlap a run.
 from __future__ import annotations
 
 import datetime as dt
-import os
 import re
 import shutil
 import uuid
@@ -32,6 +31,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from datagen import partsums
 from datagen.config import Config
 from datagen.ingest.sources import assign_dataset_id
 from datagen.lock import workspace_lock
@@ -177,7 +177,7 @@ def recover(ws: Workspace) -> int:
         for p in d.glob("ingest-*.parquet"):
             m = PART_RE.match(p.name)
             if m and m.group(1) not in committed:
-                p.unlink()
+                partsums.remove(p)
                 removed += 1
     for d in ws.tmp_dir.glob("ingest-*"):
         if d.is_dir():
@@ -243,6 +243,12 @@ class Transaction:
         if self._lock is not None:
             lock, self._lock = self._lock, None
             lock.__exit__(None, None, None)
+
+    def note(self) -> dict[str, str]:
+        """What the checksum sidecars of this batch's parts record: enough to ingest it again should a
+        part be damaged (no stage can recompute ingested rows)."""
+        return {"ingest_batch": self.batch, "kind": self.kind, "source": self.source, "file": self.file,
+                "split": self.split}
 
     # -- staging --------------------------------------------------------------------------------
     def stage(self, name: str, table: pa.Table) -> None:
@@ -528,8 +534,9 @@ class Transaction:
             pq.write_table(rows_to_table(SourceRow, [row]), dest, compression="zstd")
             parts.append(("sources", dest, name))
 
+        note = self.note()
         for table, dest, name in parts:
-            os.replace(dest, self.ws.ensure_table(table) / name)
+            partsums.commit(dest, self.ws.ensure_table(table) / name, note)
         marker = IngestBatchRow(
             ingest_batch=self.batch,
             kind=self.kind,
@@ -543,6 +550,7 @@ class Transaction:
             "ingest_batches",
             f"ingest-{self.batch}.parquet",
             pa.Table.from_pylist([marker.model_dump(mode="json")], schema=arrow_schema(IngestBatchRow)),
+            note,
         )
         self.ws.refresh_catalog()
         result.committed = True
