@@ -58,12 +58,16 @@ def _fail(msg: str, code: int = EXIT_USAGE) -> None:
     raise typer.Exit(code)
 
 
+_opened: list[Workspace] = []  # what this command opened: main() looks there for damaged parts
+
+
 def _open(workspace: Path | None) -> Workspace:
     try:
-        return Workspace.open(workspace)
+        ws = Workspace.open(workspace)
     except WorkspaceError as e:
         _fail(str(e))
-    raise AssertionError
+    _opened.append(ws)
+    return ws
 
 
 @contextmanager
@@ -167,7 +171,7 @@ def sql(query: str, workspace: WorkspaceOpt = None, as_json: JsonOpt = False) ->
     try:
         result = ws.query(query)
     except duckdb.Error as e:
-        _fail(f"query failed: {e}{_damage_hint(str(e))}")
+        _fail(f"query failed: {e}{_damage_hint(str(e), ws)}")
     rows = result.to_pylist()
     if as_json:
         print(json.dumps(rows, default=str))
@@ -365,10 +369,20 @@ def _print_damage(ws: Workspace) -> None:
         err_console.print(f"  fix: {fix}", markup=False, highlight=False)
 
 
-def _damage_hint(message: str) -> str:
+def _damage_hint(message: str, ws: Workspace | None = None) -> str:
+    """The fix for an error caused by a damaged table part: from the path in the message, else (a read
+    error that names no file) from a full check of ``ws``'s parts; "" when no part is damaged."""
     from datagen.partsums import damage_hint
 
-    return damage_hint(message)
+    if (hint := damage_hint(message)) or ws is None:
+        return hint
+    from datagen.engine.damage import scan
+
+    found = [d for d in scan(ws, full=True) if d.owner != "schema"]
+    if not found:
+        return ""
+    return ("; damaged: " + "; ".join(d.describe(ws.root) for d in found[:3])
+            + f"; `datagen verify -w {ws.root} --repair` repairs it")
 
 
 @app.command()
@@ -901,7 +915,7 @@ def main() -> None:  # pragma: no cover
     except (duckdb.Error, pa.ArrowException, OSError) as e:
         # A damaged part read by a command that does not plan (stats, show, export's reads): name the file and
         # the fix instead of a traceback. Anything else is a bug and keeps its traceback.
-        if not (hint := _damage_hint(str(e))):
+        if not (hint := _damage_hint(str(e), _opened[-1] if _opened else None)):
             raise
         err_console.print(f"[red]error:[/red] {escape(str(e))}{escape(hint)}", highlight=False)
         sys.exit(EXIT_FAILED)

@@ -32,6 +32,10 @@ def test_is_transient_tells_resource_failures_from_data_errors():
     wrapped = RuntimeError("fit failed")
     wrapped.__cause__ = MemoryError()
     assert is_transient(wrapped)
+    class OutOfMemoryError(RuntimeError):  # torch.cuda.OutOfMemoryError's shape
+        pass
+
+    assert is_transient(OutOfMemoryError("CUDA out of memory. Tried to allocate 2.00 GiB"))
     assert not is_transient(ValueError("bad bbox"))
     assert not is_transient(FileNotFoundError(errno.ENOENT, "No such file"))
     assert not is_transient(RowError("too_few_points", "3 points"))

@@ -136,6 +136,28 @@ def test_damaged_ingest_part_stops_run_with_the_file_and_the_fix(toy):
         ("tables/annotations/ingest-b0-0.parquet", "ingest", "b0")]
 
 
+def _scramble_pages(path: Path) -> None:
+    """Overwrite a part's data pages, keeping its size, magic and footer: only its checksum tells."""
+    data = bytearray(path.read_bytes())
+    footer = int.from_bytes(data[-8:-4], "little")
+    body_end = len(data) - 8 - footer
+    data[4:body_end] = bytes((i * 37 + 11) % 256 for i in range(body_end - 4))
+    path.write_bytes(bytes(data))
+
+
+def test_same_size_damage_to_an_ingest_part_is_named_not_a_traceback(toy):
+    _scramble_pages(toy.table_dir("annotations") / "ingest-b0-0.parquet")
+    p = _cli("status", "-w", str(toy.root))  # the cheap check passes; the read fails; the checksum tells
+    assert p.returncode == 0 and "Traceback" not in p.stderr, p.stderr
+    assert "tables/annotations/ingest-b0-0.parquet: checksum mismatch" in p.stderr
+    for args in (("run", "--stage", "toy"), ("stats",)):
+        p = _cli(*args, "-w", str(toy.root))
+        assert p.returncode == 1 and "Traceback" not in p.stderr, (args, p.stderr)
+        assert "ingest-b0-0.parquet" in p.stderr and "datagen verify" in p.stderr, (args, p.stderr)
+    p = _cli("sql", "-w", str(toy.root), "SELECT sum(area) FROM annotations")
+    assert p.returncode == 2 and "ingest-b0-0.parquet" in p.stderr and "Traceback" not in p.stderr, p.stderr
+
+
 def test_checksum_mismatch_is_found_by_verify_and_repaired(toy):
     before = _toy_rows(toy)
     part = toy.table_dir("toy_out") / "toy-000003.parquet"
@@ -162,13 +184,9 @@ def test_parts_without_checksums_are_decoded_and_recorded_by_repair(toy):
     rep = repair(toy)
     assert rep.ok and any("recorded the checksums of 1 parts" in a for a in rep.actions)
     assert partsums.read_sidecar(part)["sha256"] == partsums.digest(part)[1]
-    # Such a part that does not decode is damage: its data pages overwritten, magic and footer kept.
+    # Such a part that does not decode is damage.
     partsums.sidecar_path(part).unlink()
-    data = bytearray(part.read_bytes())
-    footer = int.from_bytes(data[-8:-4], "little")
-    body_end = len(data) - 8 - footer
-    data[4:body_end] = bytes((i * 37 + 11) % 256 for i in range(body_end - 4))
-    part.write_bytes(bytes(data))
+    _scramble_pages(part)
     rep = verify(toy)
     assert [d.path for d in rep.damage] == [part] and "unreadable" in rep.damage[0].problem
 

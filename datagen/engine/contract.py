@@ -86,6 +86,9 @@ TRANSIENT_ERRNOS = frozenset(
 )
 
 
+_TRANSIENT_NAMES = frozenset({"TimeoutException", "Timeout", "GetTimeoutError", "TimeoutExpired", "OutOfMemoryError"})
+
+
 def is_transient(e: BaseException) -> bool:
     """Whether ``e`` is a resource failure (out of memory, disk full, a timeout) rather than bad data.
 
@@ -102,9 +105,10 @@ def is_transient(e: BaseException) -> bool:
             return True
         if isinstance(seen, OSError) and seen.errno in TRANSIENT_ERRNOS:
             return True
-        # httpx / requests / ray timeouts do not derive from TimeoutError; match them by name
-        # rather than importing every client library here.
-        if any(c.__name__ in ("TimeoutException", "Timeout", "GetTimeoutError") for c in type(seen).__mro__):
+        # Client libraries' timeouts (httpx, requests, ray, subprocess) and torch's CUDA out-of-memory
+        # (a RuntimeError) do not derive from the builtins; match them by name rather than import
+        # every library here.
+        if any(c.__name__ in _TRANSIENT_NAMES for c in type(seen).__mro__):
             return True
         seen = seen.__cause__
     return False

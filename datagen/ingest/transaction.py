@@ -550,7 +550,6 @@ class Transaction:
             "ingest_batches",
             f"ingest-{self.batch}.parquet",
             pa.Table.from_pylist([marker.model_dump(mode="json")], schema=arrow_schema(IngestBatchRow)),
-            note,
         )
         self.ws.refresh_catalog()
         result.committed = True
