@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -15,7 +17,7 @@ from rich.table import Table
 from datagen import __version__
 from datagen.config import Config, ConfigError
 from datagen.console import make_console
-from datagen.outcome import EXIT_USAGE
+from datagen.outcome import EXIT_BUSY, EXIT_FAILED, EXIT_USAGE
 from datagen.plugins import PluginError
 from datagen.store import Workspace, WorkspaceError
 
@@ -48,6 +50,8 @@ SetOpt = Annotated[
     typer.Option("--set", help="override a config value for this run: section.key=value (repeatable)"),
 ]
 JsonOpt = Annotated[bool, typer.Option("--json", help="print JSON instead of a table")]
+WaitOpt = Annotated[bool, typer.Option("--wait", help="wait for the workspace lock when another command holds it "
+                                                     "(default: exit 3)")]
 
 
 def _fail(msg: str, code: int = EXIT_USAGE) -> None:
@@ -55,12 +59,33 @@ def _fail(msg: str, code: int = EXIT_USAGE) -> None:
     raise typer.Exit(code)
 
 
+_opened: list[Workspace] = []  # what this command opened: main() looks there for damaged parts
+
+
 def _open(workspace: Path | None) -> Workspace:
     try:
-        return Workspace.open(workspace)
+        ws = Workspace.open(workspace)
     except (WorkspaceError, ConfigError) as e:  # opening reads datagen.toml
         _fail(str(e))
-    raise AssertionError
+    _opened.append(ws)
+    return ws
+
+
+@contextmanager
+def _locked(ws: Workspace, wait: bool) -> Iterator[None]:
+    """Hold the workspace lock for a writing command (datagen.lock): exit 3 when another process holds
+    it, or with --wait say who and wait."""
+    from datagen.lock import WorkspaceBusy, workspace_lock
+
+    def waiting(holder) -> None:
+        err_console.print(f"waiting for the workspace lock: {holder.describe()} holds it", markup=False,
+                          highlight=False)
+
+    try:
+        with workspace_lock(ws, wait=wait, on_wait=waiting):
+            yield
+    except WorkspaceBusy as e:
+        _fail(str(e), EXIT_BUSY)
 
 
 def _config(ws: Workspace, set_: list[str] | None) -> Config:
@@ -157,7 +182,7 @@ def sql(query: str, workspace: WorkspaceOpt = None, as_json: JsonOpt = False) ->
         _fail(f"query failed: {e} (`datagen sql` reads files under the workspace {ws.root} only, by absolute "
               "path, and installs no extensions)")
     except duckdb.Error as e:
-        _fail(f"query failed: {e}")
+        _fail(f"query failed: {e}{_damage_hint(str(e), ws)}")
     rows = result.to_pylist()
     if as_json:
         print(json.dumps(rows, default=str))
@@ -170,6 +195,7 @@ def _run(ws: Workspace, stages: list[str], set_, force_stages, executor, workers
          out: Console | None = None, refused: str | None = None):
     """Run stages, print the summary (to ``out``), and exit with the run's code when it is not 0
     (datagen.outcome: a failed shard, or a stage that wrote nothing but errors), after ``refused``."""
+    from datagen.engine.damage import DamagedWorkspaceError
     from datagen.engine.runner import run_stages
     from datagen.outcome import empty_stages, error_kinds, run_outcome
 
@@ -179,6 +205,8 @@ def _run(ws: Workspace, stages: list[str], set_, force_stages, executor, workers
                             ray_address=ray_address, progress=progress)
     except (ConfigError, KeyError, ValueError) as e:
         _fail(str(e.args[0]) if isinstance(e, KeyError) else str(e))
+    except DamagedWorkspaceError as e:
+        _fail(str(e), EXIT_FAILED)
     rows = [
         {"stage": s.stage, "kind": s.kind, "run": s.shards_run, "skipped": s.shards_skipped,
          "failed": s.shards_failed, "rows": s.rows, "errors": s.errors, "seconds": round(s.seconds, 2)}
@@ -238,6 +266,7 @@ def run(
     plan_only: Annotated[bool, typer.Option("--plan", help="print the stages that would run and why; run none")]
     = False,
     as_json: JsonOpt = False,
+    wait: WaitOpt = False,
 ) -> None:
     """Run pipeline stages; finished shards with the same config are skipped.
 
@@ -265,7 +294,8 @@ def run(
     if plan_only:
         _print_plan(ws, names, set_, targets if force else [], as_json)
         return
-    _run(ws, names, set_, targets if force else [], executor, workers, ray_address)
+    with _locked(ws, wait):
+        _run(ws, names, set_, targets if force else [], executor, workers, ray_address)
 
 
 def _print_plan(ws: Workspace, names: list[str], set_, force_stages, as_json: bool) -> None:
@@ -291,6 +321,7 @@ def filter_(
     set_: SetOpt = None,
     executor: ExecutorOpt = None,
     workers: WorkersOpt = None,
+    wait: WaitOpt = False,
 ) -> None:
     """Aliases for the filter stages.
 
@@ -306,7 +337,8 @@ def filter_(
         names = upstream_closure(targets)
     except KeyError as e:
         _fail(str(e.args[0]))
-    _run(ws, names, set_, targets if force else [], executor, workers, None)
+    with _locked(ws, wait):
+        _run(ws, names, set_, targets if force else [], executor, workers, None)
 
 
 @app.command()
@@ -316,6 +348,7 @@ def status(workspace: WorkspaceOpt = None, set_: SetOpt = None, as_json: JsonOpt
     Example: datagen status -w ws --set translate.grid_steps=7
     """
     from datagen.engine.runner import stage_status
+    from datagen.lock import current_holder
 
     ws = _open(workspace)
     _config(ws, set_)
@@ -324,6 +357,114 @@ def status(workspace: WorkspaceOpt = None, set_: SetOpt = None, as_json: JsonOpt
         print(json.dumps(rows))
     else:
         print_rows(rows, title=f"workspace {ws.root}")
+    _print_damage(ws)
+    if (holder := current_holder(ws)) is not None:  # no lock taken: status is a read
+        err_console.print(f"busy: {holder.describe()} holds the workspace lock; these figures may change",
+                          markup=False, highlight=False)
+
+
+def _print_damage(ws: Workspace) -> None:
+    """The damaged parts the quick check finds (size, Parquet footer), each with the command that fixes it."""
+    from datagen.engine.damage import scan
+
+    for d in scan(ws):
+        if d.owner == "schema":
+            continue  # written again by the next command that opens the table
+        err_console.print(f"corrupt: {d.describe(ws.root)}", markup=False, highlight=False)
+        if d.owner == "stage":
+            fix = (f"`datagen run -w {ws.root} --stage {d.stage}` redoes it (so does `datagen verify -w {ws.root} "
+                   "--repair`)")
+        elif d.owner == "ingest":
+            fix = (f"no stage can recompute ingested rows: `datagen verify -w {ws.root} --repair` sets the batch "
+                   "aside and says which file to ingest again")
+        else:
+            fix = f"`datagen verify -w {ws.root} --repair` sets it aside and says what writes it again"
+        err_console.print(f"  fix: {fix}", markup=False, highlight=False)
+
+
+def _damage_hint(message: str, ws: Workspace | None = None) -> str:
+    """The fix for an error caused by a damaged table part: from the path in the message, else (a read
+    error that names no file) from a full check of ``ws``'s parts; "" when no part is damaged."""
+    from datagen.partsums import damage_hint
+
+    if (hint := damage_hint(message)) or ws is None:
+        return hint
+    from datagen.engine.damage import scan
+
+    found = [d for d in scan(ws, full=True) if d.owner != "schema"]
+    if not found:
+        return ""
+    return ("; damaged: " + "; ".join(d.describe(ws.root) for d in found[:3])
+            + f"; `datagen verify -w {ws.root} --repair` repairs it")
+
+
+@app.command()
+def verify(
+    workspace: WorkspaceOpt = None,
+    repair: Annotated[bool, typer.Option("--repair", help="repair what can be: redo damaged stage shards, set "
+                                                          "aside what cannot (ingest batches, user priors)")] = False,
+    artifacts: Annotated[bool, typer.Option("--artifacts/--no-artifacts", help="also check every artifact's "
+                                                                               "content hash")] = True,
+    set_: SetOpt = None,
+    executor: ExecutorOpt = None,
+    workers: WorkersOpt = None,
+    wait: WaitOpt = False,
+    as_json: JsonOpt = False,
+) -> None:
+    """Check every table part in full (its sha256 against the one recorded when it was written) and every
+    artifact; exit 0 when clean, 1 when damage was found. --repair (takes the workspace lock) redoes the
+    shards of damaged stage parts, sets aside what no stage can recompute and says what to ingest or
+    import again; it exits 0 when everything was repaired, 1 when something is left for you.
+
+    Example: datagen verify -w ws ; datagen verify -w ws --repair
+    """
+    from datagen.integrity import repair as repair_ws
+    from datagen.integrity import verify as verify_ws
+    from datagen.lock import WorkspaceBusy
+
+    ws = _open(workspace)
+    _config(ws, set_)
+
+    def say(line: str) -> None:
+        err_console.print(line, markup=False, highlight=False)
+
+    if repair:
+        try:
+            rep = repair_ws(ws, set_, executor=executor, workers=workers, progress=True, wait=wait, say=say)
+        except WorkspaceBusy as e:
+            _fail(str(e), EXIT_BUSY)
+    else:
+        rep = verify_ws(ws, artifacts=artifacts)
+    code = (0 if rep.ok else EXIT_FAILED) if repair else (0 if rep.clean else EXIT_FAILED)
+    if as_json:
+        print(json.dumps({
+            "parts": rep.parts, "artifacts": rep.artifacts, "unrecorded": rep.unrecorded,
+            "damage": [{"file": d.rel(ws.root), "problem": d.problem, "owner": d.owner, "stage": d.stage,
+                        "shard": d.shard, "batch": d.batch} for d in rep.damage]
+            + [{"file": rep.rel(a.path), "problem": a.problem, "owner": "artifact", "stage": None, "shard": None,
+                "batch": None} for a in rep.artifact_damage],
+            "actions": rep.actions, "unresolved": rep.unresolved,
+            "quarantine": rep.rel(rep.quarantine) if rep.quarantine else None,
+        }))
+        raise typer.Exit(code)
+    summary = f"checked {rep.parts} table parts and {rep.artifacts} artifacts"
+    if rep.unrecorded and not repair:
+        summary += (f" ({rep.unrecorded} parts have no recorded checksum and were decoded instead; --repair "
+                    "records them)")
+    if rep.clean:
+        console.print(f"{summary}: no damage", markup=False, highlight=False)
+    else:
+        console.print(f"{summary}: {len(rep.damage) + len(rep.artifact_damage)} damaged", markup=False,
+                      highlight=False)
+        for line in rep.lines():
+            console.print(f"  damaged: {line}", markup=False, highlight=False)
+    for line in rep.actions:
+        console.print(f"  repaired: {line}", markup=False, highlight=False)
+    for line in rep.unresolved:
+        err_console.print(f"  to do: {line}", markup=False, highlight=False)
+    if not rep.clean and not repair:
+        err_console.print(f"  fix: `datagen verify -w {ws.root} --repair`", markup=False, highlight=False)
+    raise typer.Exit(code)
 
 
 @backends_app.command("list")
@@ -393,6 +534,7 @@ def ingest_coco_cmd(
     workspace: WorkspaceOpt = None,
     set_: SetOpt = None,
     as_json: JsonOpt = False,
+    wait: WaitOpt = False,
 ) -> None:
     """Ingest a COCO-format file (COCO, LVIS, Objects365, V3Det or any other source), streaming.
 
@@ -402,12 +544,13 @@ def ingest_coco_cmd(
 
     ws = _open(workspace)
     config = _config(ws, set_)
-    try:
-        report = ingest_coco(ws, annotations, images, source=source, split=split, no_masks=no_masks,
-                             config=config, progress=True)
-    except (IngestFormatError, FileNotFoundError, ValueError) as e:
-        _fail(str(e))
-    ws.refresh_catalog()
+    with _locked(ws, wait):
+        try:
+            report = ingest_coco(ws, annotations, images, source=source, split=split, no_masks=no_masks,
+                                 config=config, progress=True)
+        except (IngestFormatError, FileNotFoundError, ValueError) as e:
+            _fail(str(e))
+        ws.refresh_catalog()
     _ingest_done(report, as_json)
 
 
@@ -423,6 +566,7 @@ def ingest_omni3d_cmd(
     workspace: WorkspaceOpt = None,
     set_: SetOpt = None,
     as_json: JsonOpt = False,
+    wait: WaitOpt = False,
 ) -> None:
     """Ingest an Omni3D-format file; its 3D boxes become ground truth for evaluation.
 
@@ -432,12 +576,13 @@ def ingest_omni3d_cmd(
 
     ws = _open(workspace)
     config = _config(ws, set_)
-    try:
-        report = ingest_omni3d(ws, annotations, images, depth_dir=depth, depth_scale=depth_scale, source=source,
-                               split=split, config=config, no_masks=no_masks, progress=True)
-    except (IngestFormatError, FileNotFoundError, ValueError) as e:
-        _fail(str(e))
-    ws.refresh_catalog()
+    with _locked(ws, wait):
+        try:
+            report = ingest_omni3d(ws, annotations, images, depth_dir=depth, depth_scale=depth_scale,
+                                   source=source, split=split, config=config, no_masks=no_masks, progress=True)
+        except (IngestFormatError, FileNotFoundError, ValueError) as e:
+            _fail(str(e))
+        ws.refresh_catalog()
     _ingest_done(report, as_json)
 
 
@@ -448,6 +593,7 @@ def priors_estimate(
     set_: SetOpt = None,
     offline: Annotated[bool, typer.Option("--offline", help="answer from the cache only; list misses")] = False,
     force: Annotated[bool, typer.Option("--force", help="ask again for every category without a user prior")] = False,
+    wait: WaitOpt = False,
 ) -> None:
     """Ask the [llm] endpoint (GPT-4.1-mini, temperature 0) for each category's size ranges.
 
@@ -456,10 +602,12 @@ def priors_estimate(
     from datagen.priors import estimate_priors
 
     ws = _open(workspace)
-    report = estimate_priors(ws, _config(ws, set_), offline=offline, progress=True, force=force)
+    config = _config(ws, set_)
+    with _locked(ws, wait):
+        report = estimate_priors(ws, config, offline=offline, progress=True, force=force)
+        ws.refresh_catalog()
     for line in report.lines:
-        console.print(line)
-    ws.refresh_catalog()
+        console.print(line, markup=False, highlight=False)  # lines name [llm]
     if report.failed:
         err_console.print(f"{len(report.failed)} categories failed; see datagen sql \"SELECT * FROM errors "
                           "WHERE stage = 'priors'\"")
@@ -472,6 +620,7 @@ def priors_import(
     builtin: Annotated[bool, typer.Option("--builtin", help="load the builtin priors (priors.builtin_file)")] = False,
     workspace: WorkspaceOpt = None,
     set_: SetOpt = None,
+    wait: WaitOpt = False,
 ) -> None:
     """Import user priors (they win over LLM and builtin ones), or the builtin file.
 
@@ -481,13 +630,14 @@ def priors_import(
 
     ws = _open(workspace)
     config = _config(ws, set_)
-    try:
-        if not (builtin or file):
-            _fail("give FILE or --builtin")
-        n = load_builtin_priors(ws, config) if builtin else import_priors(ws, file)
-    except (PriorsFileError, FileNotFoundError) as e:
-        _fail(str(e))
-    ws.refresh_catalog()
+    if not (builtin or file):
+        _fail("give FILE or --builtin")
+    with _locked(ws, wait):
+        try:
+            n = load_builtin_priors(ws, config) if builtin else import_priors(ws, file)
+        except (PriorsFileError, FileNotFoundError) as e:
+            _fail(str(e))
+        ws.refresh_catalog()
     console.print(f"imported {n} priors")
 
 
@@ -628,6 +778,7 @@ def export(
     executor: ExecutorOpt = None,
     workers: WorkersOpt = None,
     as_json: JsonOpt = False,
+    wait: WaitOpt = False,
 ) -> None:
     """Export the selected boxes of one split (Omni3D JSON + depth/{split}/*.npz in mm, Parquet, or predictions).
 
@@ -645,11 +796,14 @@ def export(
     if fmt not in FORMATS:
         _fail(f"unknown format {fmt!r}; choose one of {', '.join(FORMATS)}")
     _config(ws, set_)
-    _ensure(ws, "export", export_needs(split, fmt), set_, executor, workers)
-    try:
-        rep = export_split(ws, split, out, fmt=fmt, copy_images=copy_images, depth=not no_depth, progress=True)
-    except ExportError as e:
-        _fail(str(e))
+    # Held through the export too: a run that rewrote the selection mid-export would mix two versions.
+    with _locked(ws, wait):
+        _ensure(ws, "export", export_needs(split, fmt), set_, executor, workers)
+        try:
+            rep = export_split(ws, split, out, fmt=fmt, copy_images=copy_images, depth=not no_depth,
+                               progress=True)
+        except ExportError as e:
+            _fail(str(e))
     d = {"split": rep.split, "images": rep.images, "annotations": rep.annotations, "valid3D": rep.valid,
          "ignored": rep.ignored, "depth_maps": rep.depth_maps, "files": rep.files}
     if as_json:
@@ -667,6 +821,7 @@ def sample(
     set_: SetOpt = None,
     executor: ExecutorOpt = None,
     workers: WorkersOpt = None,
+    wait: WaitOpt = False,
 ) -> None:
     """Three-phase balanced val/test sampling (set cover, balanced fill, patching); prints achieved vs target.
 
@@ -685,14 +840,15 @@ def sample(
     unknown = [s for s in split if not hasattr(config["sample"], f"{s}_images")]
     if unknown:
         _fail(f"unknown split {unknown[0]!r}: sample has budgets for val and test only")
-    _ensure(ws, "sample", ["select"], set_, executor, workers)
-    t0 = time.perf_counter()
-    try:
-        report = sample_splits(ws, config, splits=tuple(split), progress=True)
-    except (ValueError, ConfigError) as e:
-        _fail(str(e))
-    record_table_stage(ws, "sample", set_, sum(s.n_images for s in report.splits), time.perf_counter() - t0)
-    ws.refresh_catalog()
+    with _locked(ws, wait):
+        _ensure(ws, "sample", ["select"], set_, executor, workers)
+        t0 = time.perf_counter()
+        try:
+            report = sample_splits(ws, config, splits=tuple(split), progress=True)
+        except (ValueError, ConfigError) as e:
+            _fail(str(e))
+        record_table_stage(ws, "sample", set_, sum(s.n_images for s in report.splits), time.perf_counter() - t0)
+        ws.refresh_catalog()
     console.print(report.format_report(), highlight=False, markup=False)
 
 
@@ -809,11 +965,26 @@ def demo(
 
 
 def main() -> None:  # pragma: no cover
+    import duckdb
+    import pyarrow as pa
+
+    from datagen.engine.damage import DamagedWorkspaceError
+    from datagen.lock import WorkspaceBusy
+
     try:
         app()
     except (WorkspaceError, ConfigError, PluginError) as e:
         err_console.print(f"[red]error:[/red] {escape(str(e))}", highlight=False)
-        sys.exit(EXIT_USAGE)
+        code = EXIT_BUSY if isinstance(e, WorkspaceBusy) else EXIT_FAILED if isinstance(e, DamagedWorkspaceError) \
+            else EXIT_USAGE
+        sys.exit(code)
+    except (duckdb.Error, pa.ArrowException, OSError) as e:
+        # A damaged part read by a command that does not plan (stats, show, export's reads): name the file and
+        # the fix instead of a traceback. Anything else is a bug and keeps its traceback.
+        if not (hint := _damage_hint(str(e), _opened[-1] if _opened else None)):
+            raise
+        err_console.print(f"[red]error:[/red] {escape(str(e))}{escape(hint)}", highlight=False)
+        sys.exit(EXIT_FAILED)
 
 
 if __name__ == "__main__":  # pragma: no cover

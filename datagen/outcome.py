@@ -5,7 +5,7 @@
 | 0 | success: row-level errors are allowed (counted in the summary); a stage with nothing to do is fine |
 | 1 | a shard failed, or a stage (or an ingest) wrote 0 rows and recorded errors: it produced nothing but errors |
 | 2 | usage or configuration error (bad option, unknown stage, invalid `--set`, not a workspace) |
-| 3 | the workspace is busy (another process holds its lock; reserved for the workspace lock) |
+| 3 | the workspace is busy: another process holds its lock (`datagen.lock`); `--wait` waits instead |
 
 :func:`run_outcome` and :func:`ingest_outcome` turn a finished ``RunReport`` / ``IngestReport``
 into (code, lines); on code 1 the lines name the top error kinds with their counts, an example
@@ -18,6 +18,8 @@ from collections import Counter
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
+from datagen.partsums import damage_hint
+
 if TYPE_CHECKING:  # imported for types only: the CLI imports the exit codes before anything heavy
     from datagen.engine.runner import RunReport
     from datagen.ingest.report import IngestReport
@@ -26,7 +28,7 @@ if TYPE_CHECKING:  # imported for types only: the CLI imports the exit codes bef
 EXIT_OK = 0
 EXIT_FAILED = 1
 EXIT_USAGE = 2
-EXIT_BUSY = 3  # reserved for the workspace lock; nothing returns it yet
+EXIT_BUSY = 3  # another process holds the workspace lock (datagen.lock)
 
 TOP_KINDS = 5
 # Kinds that only follow from another error (listed after the causes, whatever their counts).
@@ -133,7 +135,11 @@ def run_outcome(report: RunReport, errors: list[ErrorKind]) -> Outcome:
         code = EXIT_FAILED
         for s in report.stages:
             lines += [f"failed {f}" for f in s.failures[:20]]
-        lines.append("some shards failed; rerun the same command to redo exactly those")
+        hints = [h for s in report.stages for f in s.failures if (h := damage_hint(f))]
+        if hints:  # rerunning alone would fail on the same damaged part again
+            lines.append("some shards failed" + hints[0] + "; then rerun the same command")
+        else:
+            lines.append("some shards failed; rerun the same command to redo exactly those")
     for name in empty_stages(report):
         code = EXIT_FAILED
         s = next(s for s in report.stages if s.stage == name)

@@ -10,19 +10,20 @@ Commit protocol:
    source new to the workspace: ``ingest-<batch>.parquet``);
 4. write the IngestBatchRow last: it is the commit marker.
 A crash before step 4 leaves parts of a batch with no IngestBatchRow; the next ingest removes them
-(``recover``) before it starts. Ingests of one workspace are serialised by a file lock.
+(``recover``) before it starts. An ingest holds the workspace lock (:mod:`datagen.lock`, waiting
+for it when another ingest or a run holds it), so ingests of one workspace are serialised and never
+overlap a run.
 """
 
 from __future__ import annotations
 
 import datetime as dt
-import fcntl
 import math
-import os
 import re
 import shutil
 import uuid
 from collections.abc import Iterable
+from contextlib import AbstractContextManager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -31,8 +32,10 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from datagen import partsums
 from datagen.config import Config
 from datagen.ingest.sources import assign_dataset_id
+from datagen.lock import workspace_lock
 from datagen.store import TABLES, Workspace
 from schemas import (
     AnnotationRow,
@@ -298,7 +301,7 @@ def recover(ws: Workspace) -> int:
         for p in d.glob("ingest-*.parquet"):
             m = PART_RE.match(p.name)
             if m and m.group(1) not in committed:
-                p.unlink()
+                partsums.remove(p)
                 removed += 1
     for d in ws.tmp_dir.glob("ingest-*"):
         if d.is_dir():
@@ -337,7 +340,7 @@ class Transaction:
         self.batch = new_batch_id()
         self.dir = ws.tmp_dir / f"ingest-{self.batch}"
         self._parts: dict[str, int] = {}
-        self._lock_fd: int | None = None
+        self._lock: AbstractContextManager[None] | None = None
         self._errors: list[tuple[str, str, str]] = []
         self.flush_rows = int(config["ingest"].flush_rows)
         # Records of the file read by the image and annotation passes (good and bad alike).
@@ -347,19 +350,31 @@ class Transaction:
 
     def __enter__(self) -> Transaction:
         self.ws.tmp_dir.mkdir(parents=True, exist_ok=True)
-        # The lock is held on the tmp folder itself, so a failed ingest leaves tmp/ empty.
-        self._lock_fd = os.open(self.ws.tmp_dir, os.O_RDONLY)
-        fcntl.flock(self._lock_fd, fcntl.LOCK_EX)
-        recover(self.ws)
-        self.dir.mkdir(parents=True)
+        lock = workspace_lock(self.ws, f"ingest {self.kind} {self.file} --source {self.source}", wait=True)
+        lock.__enter__()
+        self._lock = lock
+        try:
+            recover(self.ws)
+            self.dir.mkdir(parents=True)
+        except BaseException:
+            self._release()
+            raise
         return self
 
     def __exit__(self, *exc: object) -> None:
         shutil.rmtree(self.dir, ignore_errors=True)
-        if self._lock_fd is not None:
-            fcntl.flock(self._lock_fd, fcntl.LOCK_UN)
-            os.close(self._lock_fd)
-            self._lock_fd = None
+        self._release()
+
+    def _release(self) -> None:
+        if self._lock is not None:
+            lock, self._lock = self._lock, None
+            lock.__exit__(None, None, None)
+
+    def note(self) -> dict[str, str]:
+        """What the checksum sidecars of this batch's parts record: enough to ingest it again should a
+        part be damaged (no stage can recompute ingested rows)."""
+        return {"ingest_batch": self.batch, "kind": self.kind, "source": self.source, "file": self.file,
+                "split": self.split}
 
     # -- staging --------------------------------------------------------------------------------
     def stage(self, name: str, table: pa.Table) -> None:
@@ -645,8 +660,9 @@ class Transaction:
             pq.write_table(rows_to_table(SourceRow, [row]), dest, compression="zstd")
             parts.append(("sources", dest, name))
 
+        note = self.note()
         for table, dest, name in parts:
-            os.replace(dest, self.ws.ensure_table(table) / name)
+            partsums.commit(dest, self.ws.ensure_table(table) / name, note)
         marker = IngestBatchRow(
             ingest_batch=self.batch,
             kind=self.kind,
