@@ -4,6 +4,8 @@
 - ``prior_fit`` (ours): the visible part's box extended to the category's size prior
   (:func:`datagen.lifting.prior_fit.fit_prior_box`); objects of a category without a prior get no
   candidate. Priors are the workspace's effective ones (user > llm > builtin), read at setup.
+- ``mesh_complete`` (ours): the points completed by mirror symmetry and down to their support, then
+  the hull's gravity-aligned box (:func:`datagen.lifting.mesh_complete.fit_mesh_complete`).
 - ``tight_pca_baseline``: the evaluation-only reference (a tight PCA box over the box's depth);
   never selected, exported or counted among the five candidates.
 """
@@ -16,6 +18,8 @@ from datagen.config import Config
 from datagen.lifting.baseline import fit_tight_pca_baseline
 from datagen.lifting.config import BaselineConfig, RansacPcaConfig
 from datagen.lifting.context import ImageContext, ObjectTarget
+from datagen.lifting.mesh_complete import fit_mesh_complete, view_evidence
+from datagen.lifting.mesh_complete_config import MeshCompleteConfig
 from datagen.lifting.prior_fit import fit_prior_box
 from datagen.lifting.prior_fit_config import PriorFitConfig
 from datagen.lifting.ransac_pca import FitResult, fit_ransac_pca
@@ -52,6 +56,17 @@ class PriorFit(CandidateGenerator):
             return None
         return fit_prior_box(target.points, image.gravity, prior, image.K, image.boxes[target.annotation_id],
                              self.settings, target.rng, floor=image.floor, depth_m=image.depth_m)
+
+
+class MeshComplete(CandidateGenerator):
+    name = "mesh_complete"
+    description = "visible points completed by mirror symmetry and support, hull, upright box (ours)"
+    config_model = MeshCompleteConfig
+
+    def fit_object(self, image: ImageContext, target: ObjectTarget) -> FitResult | None:
+        aid = target.annotation_id
+        ev = view_evidence(image.depth_m, image.K, image.boxes[aid], image.masks[aid], self.settings.claim_dilate_px)
+        return fit_mesh_complete(target.points, image.gravity, ev, self.settings, target.rng, floor=image.floor)
 
 
 class TightPcaBaseline(CandidateGenerator):
