@@ -33,6 +33,9 @@ app.add_typer(ingest_app, name="ingest")
 backends_app = typer.Typer(help="Model and method backends (depth, intrinsics, gravity, super-resolution, "
                            "generators, scorers) and whether each can run here.", no_args_is_help=True)
 app.add_typer(backends_app, name="backends")
+candidates_app = typer.Typer(help="Candidates computed elsewhere (a model run as its own job): import them.",
+                             no_args_is_help=True)
+app.add_typer(candidates_app, name="candidates")
 
 # Not cut to 80 columns when piped (datagen.console); tables and --json go to stdout, the rest to stderr.
 console = make_console()
@@ -489,26 +492,77 @@ def priors_export(file: Path, workspace: WorkspaceOpt = None, set_: SetOpt = Non
     console.print(f"wrote {n} priors to {file}")
 
 
+# -- candidates import ----------------------------------------------------------------------------
+@candidates_app.command("import")
+def candidates_import_cmd(
+    files: Annotated[list[Path], typer.Argument(help="JSONL or Parquet files, one row per box")],
+    generator: Annotated[str, typer.Option("--generator", help="the name the rows are imported under (free-form)")],
+    source: Annotated[str | None, typer.Option("--source", help="the source whose own ids the rows use "
+                                                                "(source_annotation_id, image_id)")] = None,
+    replace: Annotated[bool, typer.Option("--replace", help="replace boxes an earlier import gave the same "
+                                                            "(annotation, generator)")] = False,
+    min_iou: Annotated[float, typer.Option("--iou", help="2D IoU at which an image_id + bbox2D row matches an "
+                                                         "object")] = 0.5,
+    workspace: WorkspaceOpt = None,
+    set_: SetOpt = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Import candidate boxes computed elsewhere as parts of candidates_raw; the next run refines them.
+
+    Bad rows become errors rows (stage import) naming the file and line; the good rows are kept; a
+    file imported twice adds nothing.
+
+    Example: datagen candidates import -w ws --generator sam3d_cluster sam3d_boxes.jsonl
+    """
+    from datagen.lifting.imports import CandidateImportError, import_candidates
+
+    ws = _open(workspace)
+    cfg = _config(ws, set_)
+    try:
+        rep = import_candidates(ws, generator, files, source=source, replace=replace, min_iou=min_iou,
+                                computed=cfg["candidates"].generators)  # type: ignore[attr-defined]
+    except CandidateImportError as e:
+        _fail(str(e))
+    if as_json:
+        print(json.dumps(rep.to_dict()))
+    else:
+        print_rows([{"generator": rep.generator, "rows": rep.rows_read, "imported": rep.imported,
+                     "replaced": rep.replaced, "errors": rep.errors,
+                     "already imported": len(rep.already_imported)}], title="candidates import")
+        for kind, n in sorted(rep.error_kinds.items()):
+            console.print(f"  {kind}: {n} (datagen sql -w {ws.root} \"SELECT * FROM errors WHERE stage = 'import'\")",
+                          markup=False, highlight=False)
+        for f in rep.already_imported:
+            console.print(f"  {f}: imported before, nothing added", markup=False, highlight=False)
+    if rep.imported == 0 and rep.errors and not rep.already_imported:
+        raise typer.Exit(1)
+
+
 # -- evaluation -----------------------------------------------------------------------------------
 @eval_app.command("candidates")
 def eval_candidates_cmd(
     workspace: WorkspaceOpt = None,
     masks: Annotated[str, typer.Option("--masks", help="all | with_mask | box_only objects")] = "all",
+    max_visibility: Annotated[float | None, typer.Option(
+        "--max-visibility", help="only objects whose GT visibility is below this (partly visible)")] = None,
     as_json: JsonOpt = False,
 ) -> None:
-    """Candidate quality per generator and step against GT boxes (3D IoU, centre/size/yaw errors).
+    """Candidate quality per generator and step against GT boxes (3D IoU, centre/size/yaw errors), every
+    generator (imported ones too), and the best-of oracles (all real candidates; the five the cap kept).
 
-    Example: datagen eval candidates -w ws --json
+    Example: datagen eval candidates -w ws --max-visibility 0.6 --json
     """
     from datagen.evaluation.candidates import evaluate_candidates
 
     ws = _open(workspace)
-    report = evaluate_candidates(ws, masks=masks)
+    report = evaluate_candidates(ws, masks=masks, max_visibility=max_visibility)
     if as_json:
         print(json.dumps(report))
         return
     print_rows(report["by_generator"], title="candidates vs ground truth")
     print_rows([{"step": k, **v} for k, v in report["best_of"].items()], title="best of candidates (oracle)")
+    print_rows([{"step": k, **v} for k, v in report["best_of_five"].items()],
+               title="best of the candidates the cap kept (oracle of the five)")
 
 
 @eval_app.command("predictions")

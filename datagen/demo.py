@@ -21,8 +21,10 @@ from datagen.store import Workspace
 
 VARIANTS = (("masks", "synth", False), ("box-only", "synth", True), ("sparse depth", "synth-sparse", False))
 # The synth source stands in for COCO/LVIS/Objects365 in the val/test sampling; small budgets for a small demo.
+# The evaluation-only baseline runs beside the real generators, so the summary measures against it.
 DEMO_OVERRIDES = ["sample.source_shares={synth = 1.0}", "sample.val_images=2", "sample.test_images=2",
-                  "sample.min_per_category=1"]
+                  "sample.min_per_category=1",
+                  'candidates.generators=["ransac_pca", "prior_fit", "mesh_complete", "tight_pca_baseline"]']
 
 
 @dataclass

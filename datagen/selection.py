@@ -29,8 +29,16 @@ class SelectConfig(Section):
     )
 
 
+def priority_order_sql(priority: list[str], alias: str = "c") -> str:
+    """The ORDER BY terms ranking one annotation's candidates (alias ``alias``): the first generator in
+    ``priority`` first, generators not listed after (by name), then the lowest loss, then the id.
+    Shared by the selection and the candidate cap, so the cap keeps what the selection would prefer."""
+    prio = sql_list(priority)
+    return (f"coalesce(nullif(list_position({prio}, {alias}.generator), 0), 1000), {alias}.generator, "
+            f"{alias}.loss ASC NULLS LAST, {alias}.candidate_id")
+
+
 def select_sql(cfg: SelectConfig) -> str:
-    prio = sql_list(cfg.generator_priority)
     eval_only = sql_list(sorted(evaluation_only_generators()))
     return f"""
 WITH failed AS (
@@ -38,9 +46,7 @@ WITH failed AS (
   FROM filter_results WHERE candidate_id IS NOT NULL AND NOT passed GROUP BY candidate_id),
 ranked AS (
   SELECT c.annotation_id, c.candidate_id,
-         row_number() OVER (PARTITION BY c.annotation_id ORDER BY
-            coalesce(nullif(list_position({prio}, c.generator), 0), 1000), c.generator,
-            c.loss ASC NULLS LAST, c.candidate_id) AS rk
+         row_number() OVER (PARTITION BY c.annotation_id ORDER BY {priority_order_sql(cfg.generator_priority)}) AS rk
   FROM final_candidates c LEFT JOIN failed f USING (candidate_id)
   WHERE f.candidate_id IS NULL AND NOT list_contains({eval_only}, c.generator)),
 why AS (

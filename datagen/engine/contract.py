@@ -94,6 +94,7 @@ class Stage:
     after: ClassVar[tuple[str, ...]] = ()  # ordering beyond the tables read (rarely needed)
     outputs: ClassVar[tuple[type[Row], ...]] = ()
     config_section: ClassVar[str | None] = None
+    reads_config: ClassVar[tuple[str, ...]] = ()  # other sections it reads: part of its key, so they make it stale
     resources: ClassVar[Resources] = Resources()
 
     def section(self, config: Config) -> BaseModel | None:

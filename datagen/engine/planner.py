@@ -1,14 +1,18 @@
 """The planner: the expected input key of every (stage, shard), compared with the run records.
 
-A key fingerprints the stage's version, its config section, the keys of the stages it runs after
-and the ingest batches of the shard. A run skips records whose key matches, redoes failed, missing
-and stale ones, and ``--force`` redoes all. Table stages also fingerprint the parts of the tables
-they read (name, size, mtime), so data written outside the engine (imported priors, LLM
-estimates) makes them stale too.
+A key fingerprints the stage's version, its config section (and the other sections it declares
+in ``reads_config``), the keys of the stages it runs after and the ingest batches of the shard. A
+run skips records whose key matches, redoes failed, missing and stale ones, and ``--force`` redoes
+all. Table stages also fingerprint the parts of the tables they read (name, size, mtime), so data
+written outside the engine (imported priors, LLM estimates) makes them stale too. Shard stages
+fingerprint the parts of their input tables that no stage wrote (``datagen candidates import``
+writes ``candidates_raw`` parts of its own), per shard, so an import makes the shards it touched
+stale.
 """
 
 from __future__ import annotations
 
+import re
 from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any
@@ -22,6 +26,7 @@ from datagen.store import Workspace
 from schemas import TABLES
 
 STATES = ("done", "stale", "failed", "missing")
+_SHARD_SUFFIX = re.compile(r"-(\d{6})\.parquet$")
 
 
 class Planner:
@@ -43,10 +48,27 @@ class Planner:
         self.shards: list[int] = [int(r[0]) for r in rows]
         self._ingest_key = {int(r[0]): fingerprint(r[1]) for r in rows}
         self._cache: dict[tuple[str, int], str] = {}
+        self._external: dict[str, dict[int, str]] = {}
 
     def config_hash(self, stage: type[Stage]) -> str:
         section = self.config.section_hash(stage.config_section) if stage.config_section else ""
-        return fingerprint(stage.version, section, self.config.workspace.seed)
+        extra = [self.config.section_hash(s) for s in stage.reads_config]
+        return fingerprint(stage.version, section, self.config.workspace.seed, *([extra] if extra else []))
+
+    def external_parts(self, table: str) -> dict[int, str]:
+        """shard -> fingerprint (names, sizes, mtimes) of the parts of a partitioned table that no
+        registered stage wrote (their names do not start with ``<stage>-``), e.g. imported candidates."""
+        if table not in self._external:
+            writers = tuple(f"{n}-" for n in STAGES)
+            per: dict[int, list] = {}
+            for p in self.ws.parts(table):
+                m = _SHARD_SUFFIX.search(p.name)
+                if m is None or p.name.startswith(writers):
+                    continue
+                st = p.stat()
+                per.setdefault(int(m.group(1)), []).append((p.name, st.st_size, st.st_mtime_ns))
+            self._external[table] = {k: fingerprint(sorted(v)) for k, v in per.items()}
+        return self._external[table]
 
     def key(self, stage_name: str, shard: int) -> str:
         ck = (stage_name, shard)
@@ -60,7 +82,11 @@ class Planner:
         else:
             ups = [self.key(u, shard) if get_stage(u).kind == "shard" else self.table_input_key(u)
                    for u in upstream(stage_name)]
-            key = fingerprint(stage_name, self.config_hash(stage), ups, self._ingest_key.get(shard, ""))
+            external = [(t, ext) for t in stage.inputs if t in TABLES and TABLES[t].partitioned
+                        and (ext := self.external_parts(t).get(shard))]
+            # Only shards with such parts get the extra term: other keys stay what they were.
+            key = fingerprint(stage_name, self.config_hash(stage), ups, self._ingest_key.get(shard, ""),
+                              *([external] if external else []))
         self._cache[ck] = key
         return key
 

@@ -2,8 +2,11 @@
 
 Per generator and step (raw, translated, rotated): median and mean 3D IoU, share with IoU >= 0.25
 and >= 0.5, centre error relative to GT depth, per-axis relative size error, canonical yaw error,
-and the best-of-candidates oracle (max IoU over the real generators of an object); also per
-category. Everything is computed over whole columns (exact oriented 3D IoU, vectorised).
+and the best-of-candidates oracle (max IoU over the real generators of an object), and the same
+over the candidates the ``cap`` stage kept (at most five per object: the oracle a perfect choice
+among the five shown reaches); also per category. Every generator in the tables is reported,
+imported ones too. ``max_visibility`` restricts it to partly visible objects (GT visibility below
+it). Everything is computed over whole columns (exact oriented 3D IoU, vectorised).
 """
 
 from __future__ import annotations
@@ -23,7 +26,9 @@ EVAL_SQL = """
 SELECT c.candidate_id, c.annotation_id, c.generator, c.step, o.category_id,
        c.center_cam, c.dimensions, c.R_cam,
        o.gt_box3d.center_cam AS gt_center, o.gt_box3d.dimensions AS gt_dims, o.gt_box3d.R_cam AS gt_R,
-       (o.mask_rle IS NOT NULL) AS has_mask
+       (o.mask_rle IS NOT NULL) AS has_mask, o.gt_box3d.visibility AS visibility,
+       (c.candidate_id IN (SELECT candidate_id FROM filter_results
+                           WHERE filter = 'candidate_cap' AND NOT passed)) AS capped
 FROM candidates c JOIN objects o USING (annotation_id)
 WHERE o.gt_box3d IS NOT NULL
 """
@@ -66,18 +71,29 @@ def _summary(iou: np.ndarray, extra: dict[str, np.ndarray] | None = None) -> dic
     return out
 
 
+def _best_of(iou: np.ndarray, ann: np.ndarray) -> dict[str, Any]:
+    """Max IoU per annotation (the oracle a perfect selector reaches), summarised."""
+    order = np.lexsort((-iou, ann))
+    a_sorted = ann[order]
+    first = np.r_[True, a_sorted[1:] != a_sorted[:-1]]
+    return _summary(iou[order][first])
+
+
 def evaluate_candidates(ws: Workspace, evaluation_only: frozenset[str] | None = None,
-                        masks: str = "all") -> dict[str, Any]:
+                        masks: str = "all", max_visibility: float | None = None) -> dict[str, Any]:
     """The JSON report of `datagen eval candidates`. ``masks``: all | with_mask | box_only;
-    ``evaluation_only``: the reference generators (default: the registered evaluation-only ones)."""
+    ``evaluation_only``: the reference generators (default: the registered evaluation-only ones);
+    ``max_visibility``: only objects whose GT visibility is known and below it."""
     if evaluation_only is None:
         evaluation_only = evaluation_only_generators()
     t = ws.query(EVAL_SQL)
     if masks != "all":
         want = masks == "with_mask"
         t = t.filter(pc.equal(t["has_mask"], want))
+    if max_visibility is not None:
+        t = t.filter(pc.fill_null(pc.less(t["visibility"], max_visibility), False))
     if t.num_rows == 0:
-        return {"by_generator": [], "best_of": {}, "by_category": [], "n_objects": 0}
+        return {"by_generator": [], "best_of": {}, "best_of_five": {}, "by_category": [], "n_objects": 0}
     err = candidate_errors(t)
     gen = np.asarray(t["generator"].to_pylist(), dtype=object)
     step = np.asarray(t["step"].to_pylist(), dtype=object)
@@ -91,21 +107,21 @@ def evaluate_candidates(ws: Workspace, evaluation_only: frozenset[str] | None = 
                 extra = {k: err[k][m] for k in ("center_err_rel", "size_err", "yaw_err_deg")}
                 by_gen.append({"generator": g, "step": s, **_summary(err["iou"][m], extra)})
     best_of: dict[str, Any] = {}
+    best_of_five: dict[str, Any] = {}
     real = ~np.isin(gen, list(evaluation_only))
+    kept = real & ~np.asarray(t["capped"].to_pylist(), dtype=bool)
     for s in STEPS:
         m = real & (step == s)
-        if not m.any():
-            continue
-        # Max IoU per annotation over the real generators: the oracle a perfect selector reaches.
-        order = np.lexsort((-err["iou"][m], ann[m]))
-        a_sorted = ann[m][order]
-        first = np.r_[True, a_sorted[1:] != a_sorted[:-1]]
-        best_of[s] = _summary(err["iou"][m][order][first])
+        if m.any():
+            best_of[s] = _best_of(err["iou"][m], ann[m])
+        k = kept & (step == s)
+        if k.any():
+            best_of_five[s] = _best_of(err["iou"][k], ann[k])
     by_cat = []
     final = step == "rotated"
     for g in sorted(set(gen[final])):
         for k in sorted(set(cat[final & (gen == g)])):
             m = final & (gen == g) & (cat == k)
             by_cat.append({"category": k, "generator": g, "step": "rotated", **_summary(err["iou"][m])})
-    return {"by_generator": by_gen, "best_of": best_of, "by_category": by_cat,
+    return {"by_generator": by_gen, "best_of": best_of, "best_of_five": best_of_five, "by_category": by_cat,
             "n_objects": int(len(set(ann)))}

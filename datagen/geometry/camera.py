@@ -28,6 +28,7 @@ __all__ = [
     "near_plane_cut",
     "project_boxes",
     "project_points",
+    "rebase_boxes_intrinsics",
     "scale_boxes_xyxy",
     "scale_intrinsics",
 ]
@@ -256,3 +257,40 @@ def default_intrinsics(width: int, height: int) -> np.ndarray:
     return np.array(
         [[f, 0.0, (width - 1) / 2.0], [0.0, f, (height - 1) / 2.0], [0.0, 0.0, 1.0]], dtype=np.float64
     )
+
+
+def _rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Rotations (..., 3, 3) taking unit vectors a (..., 3) onto unit vectors b (..., 3) (Rodrigues;
+    identity where they agree)."""
+    v = np.cross(a, b)
+    c = np.sum(a * b, -1)
+    vx = np.zeros(v.shape + (3,))
+    vx[..., 0, 1], vx[..., 0, 2], vx[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
+    vx[..., 1, 0], vx[..., 2, 0], vx[..., 2, 1] = v[..., 2], -v[..., 1], v[..., 0]
+    k = (1.0 / np.maximum(1.0 + c, 1e-12))[..., None, None]
+    return np.eye(3) + vx + (vx @ vx) * k
+
+
+def rebase_boxes_intrinsics(center: np.ndarray, dimensions: np.ndarray, R: np.ndarray, K_src: np.ndarray,
+                            K_dst: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Boxes predicted with camera K_src, moved to camera K_dst so that they look the same in the image.
+
+    A model that ran with other intrinsics (its own estimate, another resolution's K) placed each
+    box where it saw the object: at a pixel, with an apparent size. Under K_dst the box keeps its
+    metric size, its centre's pixel and its apparent size (so its depth scales with the focal
+    length: z' = z f_dst / f_src, f = sqrt(fx fy), Omni3D's virtual depth), and turns with its
+    viewing ray (the orientation relative to the ray, which is what the image shows, is kept).
+    K_src and K_dst (3, 3) map to the same pixels (scale one first when they belong to different
+    resolutions: :func:`scale_intrinsics`); equal matrices change nothing.
+    center (..., 3) m, dimensions (..., 3), R (..., 3, 3) -> the same, in the K_dst camera frame.
+    """
+    c = np.asarray(center, dtype=np.float64)
+    R = np.asarray(R, dtype=np.float64)
+    Ks, Kd = np.asarray(K_src, dtype=np.float64), np.asarray(K_dst, dtype=np.float64)
+    uv = project_points(c, Ks)
+    z = c[..., 2] * np.sqrt(Kd[0, 0] * Kd[1, 1]) / np.sqrt(Ks[0, 0] * Ks[1, 1])
+    ray = np.concatenate([uv, np.ones(uv.shape[:-1] + (1,))], -1) @ np.linalg.inv(Kd).T
+    c2 = ray * (z / ray[..., 2])[..., None]
+    turn = _rotation_between(c / np.linalg.norm(c, axis=-1, keepdims=True),
+                             c2 / np.linalg.norm(c2, axis=-1, keepdims=True))
+    return c2, np.array(dimensions, dtype=np.float64, copy=True), turn @ R

@@ -23,13 +23,25 @@ from datagen.models.registry import backend_settings, generators, with_backend_s
 from datagen.store import Workspace, safe_name
 from schemas import ObjectPointsRow, Row
 
+CPU_GENERATORS = ("ransac_pca", "prior_fit", "mesh_complete")
+MODEL_GENERATORS = ("sam3d", "labelany3d", "3dmood", "detany3d")
+
+
+def default_generators() -> list[str]:
+    """The CPU generators, plus each of the paper's model generators whose backend is ready here with its
+    default settings (``datagen backends list``); the evaluation-only baseline only where asked for."""
+    known = generators()
+    ready = [n for n in MODEL_GENERATORS if n in known and str(known[n].status().state) == "ready"]
+    return [n for n in CPU_GENERATORS if n in known] + ready
+
 
 class CandidatesSection(Section):
     """Candidate generators run per object, and their parameters."""
 
-    generators: list[str] = Field(["ransac_pca", "prior_fit", "tight_pca_baseline"],
-                                  description="generators to run, by name (datagen backends list); "
-                                  "tight_pca_baseline is evaluation-only")
+    generators: list[str] = Field(default_factory=default_generators,
+                                  description="generators to run, by name (datagen backends list); default: "
+                                  "ransac_pca, prior_fit, mesh_complete and the model generators that are ready; "
+                                  "add tight_pca_baseline (evaluation-only) to measure against it")
     points: ObjectPointsConfig = Field(default_factory=ObjectPointsConfig, description="object point extraction")
 
     @field_validator("generators")

@@ -31,7 +31,8 @@ from scipy.spatial import cKDTree
 from datagen.geometry.gravity import gravity_aligned_frame
 from datagen.lifting.ransac_pca import FitResult, footprint_box
 
-__all__ = ["MeshAlignment", "UprightRectangle", "align_mesh_to_points", "gravity_aligned_box", "hull_points",
+__all__ = ["MeshAlignment", "UprightRectangle", "align_mesh_to_points", "box_from_model_mesh", "gravity_aligned_box",
+           "hull_points",
            "upright_rectangle", "visible_surface"]
 
 
@@ -273,3 +274,27 @@ def align_mesh_to_points(mesh: trimesh.Trimesh, points: np.ndarray, K: np.ndarra
         if step < 1e-4:
             break
     return MeshAlignment(scale=s, translation=t, centre=centre, residual_m=resid, iterations=done)
+
+
+def box_from_model_mesh(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray | None, K: np.ndarray,
+                        image_size: tuple[int, int], gravity: np.ndarray, align: bool = True,
+                        iterations: int = 30, rng: np.random.Generator | None = None) -> FitResult:
+    """The box of a mesh a model placed in the camera frame: aligned to the object's scene points
+    (scale and translation from the depth; skipped when ``align`` is off or there are fewer than 3
+    points), then the gravity-aligned least-area box of its vertices.
+
+    vertices (N, 3) m camera frame, faces (M, 3); points (P, 3) m the object's points from the depth
+    map (camera frame); K (3, 3) px and image_size (w, h) of that depth map; gravity (3,) down.
+    Diagnostics add ``mesh_scale``, ``mesh_shift_m`` and ``mesh_residual_m`` of the alignment.
+    """
+    mesh = trimesh.Trimesh(vertices=np.asarray(vertices, dtype=np.float64), faces=np.asarray(faces), process=False)
+    V = np.asarray(mesh.vertices)
+    diag = {"mesh_scale": 1.0, "mesh_shift_m": 0.0, "mesh_residual_m": float("nan")}
+    if align and points is not None and len(points) >= 3:
+        al = align_mesh_to_points(mesh, points, K, image_size, iterations=iterations, rng=rng)
+        V = al.apply(V)
+        diag = {"mesh_scale": al.scale, "mesh_shift_m": float(np.linalg.norm(al.translation)),
+                "mesh_residual_m": al.residual_m}
+    fit = gravity_aligned_box(V, gravity)
+    fit.diagnostics.update(diag)
+    return fit

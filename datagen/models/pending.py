@@ -2,19 +2,27 @@
 ``not_implemented`` and choosing one is a clear "not implemented: ..." error at setup.
 
 Each names the model of the WildDet3D-Data pipeline it stands for. They become real adapters
-(with loading code for local checkpoints) in their own modules.
+(with loading code for local checkpoints) in their own modules. The candidate generators did:
+``datagen.models.sam3d``, ``mood3d``, ``detany3d`` and ``labelany3d``; their names stay importable
+from here for installs whose entry points still point at this module.
 """
 
 from __future__ import annotations
 
 from datagen.models.base import (
-    CandidateGenerator,
     DepthBackend,
     GravityBackend,
     IntrinsicsBackend,
     Scorer,
     SuperResBackend,
 )
+from datagen.models.detany3d import DetAny3dGenerator
+from datagen.models.labelany3d import LabelAny3dGenerator
+from datagen.models.mood3d import Mood3dGenerator
+from datagen.models.sam3d import Sam3dGenerator
+
+__all__ = ["DetAny3dGenerator", "InvSRSuperRes", "LabelAny3dGenerator", "MoGe2Depth", "Mood3dGenerator",
+           "PerspectiveFieldsGravity", "RealEsrganSuperRes", "Sam3dGenerator", "VlmScorer", "WildCameraIntrinsics"]
 
 
 class MoGe2Depth(DepthBackend):
@@ -44,30 +52,6 @@ class RealEsrganSuperRes(SuperResBackend):
 class InvSRSuperRes(SuperResBackend):
     name = "invsr"
     description = "InvSR diffusion super-resolution (paper); adapter not written yet"
-    implemented = False
-
-
-class Sam3dGenerator(CandidateGenerator):
-    name = "sam3d"
-    description = "SAM-3D candidates (paper); adapter not written yet"
-    implemented = False
-
-
-class Mood3dGenerator(CandidateGenerator):
-    name = "3dmood"
-    description = "3D-MOOD candidates (paper); adapter not written yet"
-    implemented = False
-
-
-class DetAny3dGenerator(CandidateGenerator):
-    name = "detany3d"
-    description = "DetAny3D candidates (paper); adapter not written yet"
-    implemented = False
-
-
-class LabelAny3dGenerator(CandidateGenerator):
-    name = "labelany3d"
-    description = "LabelAny3D candidates (paper); adapter not written yet"
     implemented = False
 
 
