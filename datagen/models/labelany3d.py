@@ -19,10 +19,11 @@ Per object with a mask:
    ``crop_padding`` on each side, resized to ``crop_size``: an RGBA image.
 2. Output: TRELLIS's mesh in its normalised object frame (z up, within the unit cube).
 3. Alignment (ours; LabelAny3D aligns by depth too): the mesh stands upright (its z along -gravity)
-   and is turned about gravity by each of ``yaw_steps`` yaws; at each, its scale and translation
-   are fitted to the object's scene points (:func:`datagen.lifting.mesh_box.align_mesh_to_points`);
-   the yaw with the smallest residual wins, and the placed mesh is boxed by the gravity-aligned
-   least-area box of its hull (the step SAM-3D's meshes go through).
+   and is turned about gravity by each of ``yaw_steps`` yaws, then finer around the best; at each,
+   its scale and translation are fitted to the object's scene points
+   (:func:`datagen.lifting.mesh_box.align_mesh_to_points`); the yaw with the smallest residual wins,
+   and the placed mesh is boxed by the gravity-aligned least-area box of its hull (the step SAM-3D's
+   meshes go through).
 """
 
 from __future__ import annotations
@@ -59,7 +60,7 @@ class LabelAny3dConfig(Section):
     device: str = Field("cuda", description="torch device")
     crop_padding: float = Field(0.1, ge=0.0, description="the crop square grows by this share of its side, per side")
     crop_size: int = Field(518, gt=0, description="crop side in px given to TRELLIS")
-    yaw_steps: int = Field(16, ge=1, description="(ours) yaws about gravity tried when placing the mesh")
+    yaw_steps: int = Field(12, ge=1, description="(ours) yaws about gravity tried when placing the mesh (then 5 finer)")
     align_iterations: int = Field(20, ge=1, description="(ours) alignment iterations per yaw")
 
 
@@ -89,26 +90,29 @@ def object_crop(rgb: np.ndarray, mask: np.ndarray, box_xyxy: np.ndarray, padding
 def place_canonical_mesh(mesh: trimesh.Trimesh, points: np.ndarray, K: np.ndarray, image_size: tuple[int, int],
                          gravity: np.ndarray, yaw_steps: int, iterations: int,
                          rng: np.random.Generator | None = None) -> tuple[np.ndarray, dict[str, float]]:
-    """A mesh in a z-up object frame placed on an object's scene points: upright, the best of
-    ``yaw_steps`` yaws about gravity, scale and translation fitted per yaw. Returns the placed
-    vertices (N, 3) m camera frame and diagnostics (yaw, scale, residual)."""
+    """A mesh in a z-up object frame placed on an object's scene points: upright, turned about gravity,
+    scaled and moved. ``yaw_steps`` yaws are tried with a short alignment each (scale and translation,
+    a quarter of ``iterations``), then five yaws within half a step of the best with the full one; the
+    smallest median residual wins. Returns the placed vertices (N, 3) m camera frame and diagnostics
+    (yaw, scale, residual)."""
     P = np.asarray(points, dtype=np.float64)
     V0 = np.asarray(mesh.vertices, dtype=np.float64) @ Z_UP_TO_LOCAL.T
     V0 = V0 - 0.5 * (V0.min(0) + V0.max(0))
     # Start at the points' size: the model's frame is normalised, the depth is metric.
-    ext_pts = float(np.linalg.norm(P.max(0) - P.min(0)))
-    s0 = ext_pts / max(float(np.linalg.norm(V0.max(0) - V0.min(0))), 1e-9)
-    best: tuple[float, np.ndarray, dict[str, float]] | None = None
-    for yaw in np.linspace(0.0, 2.0 * np.pi, yaw_steps, endpoint=False):
-        R = upright_rotation(gravity, yaw)
-        V = (s0 * V0) @ R.T + np.median(P, axis=0)
-        placed = trimesh.Trimesh(vertices=V, faces=mesh.faces, process=False)
-        al = align_mesh_to_points(placed, P, K, image_size, iterations=iterations, rng=rng)
-        if best is None or al.residual_m < best[0]:
-            best = (al.residual_m, al.apply(V), {"mesh_yaw_deg": float(np.degrees(yaw)), "mesh_scale": s0 * al.scale,
-                                                  "mesh_residual_m": al.residual_m})
-    assert best is not None
-    return best[1], best[2]
+    s0 = float(np.linalg.norm(P.max(0) - P.min(0))) / max(float(np.linalg.norm(V0.max(0) - V0.min(0))), 1e-9)
+
+    def placed(yaw: float, its: int, samples: int) -> tuple[float, np.ndarray, float]:
+        V = (s0 * V0) @ upright_rotation(gravity, yaw).T + np.median(P, axis=0)
+        al = align_mesh_to_points(trimesh.Trimesh(vertices=V, faces=mesh.faces, process=False), P, K, image_size,
+                                  iterations=its, n_samples=samples, rng=rng)
+        return al.residual_m, al.apply(V), s0 * al.scale
+
+    step = 2.0 * np.pi / yaw_steps
+    coarse = [(placed(y, max(iterations // 4, 1), 3000), y) for y in np.arange(yaw_steps) * step]
+    y0 = min(coarse, key=lambda r: r[0][0])[1]
+    fine = [(placed(y, iterations, 8000), y) for y in y0 + np.linspace(-0.5, 0.5, 5) * step]
+    (res, V, scale), yaw = min(fine, key=lambda r: r[0][0])
+    return V, {"mesh_yaw_deg": float(np.degrees(yaw) % 360.0), "mesh_scale": scale, "mesh_residual_m": res}
 
 
 class LabelAny3dGenerator(CandidateGenerator):
