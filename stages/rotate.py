@@ -15,7 +15,7 @@ register_section("rotate", RotateConfig)
 @register_stage
 class RotateStage(ShardStage):
     name = "rotate"
-    version = 2  # 2: cylinder outlines, no yaw search for round objects
+    version = 3  # 2: cylinder outlines, no yaw search for round objects; 3: amodal candidates: 3D terms only
     inputs = ("images", "geometry", "objects", "object_points", "candidates_translated")
     outputs = (RotatedCandidateRow,)
     config_section = "rotate"

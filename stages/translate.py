@@ -15,7 +15,7 @@ register_section("translate", TranslateConfig)
 @register_stage
 class TranslateStage(ShardStage):
     name = "translate"
-    version = 2  # 2: faces-to-cloud tightness, min_improvement, cylinder outlines
+    version = 3  # 2: faces-to-cloud tightness, min_improvement, cylinder outlines; 3: amodal candidates: 3D terms only
     inputs = ("images", "geometry", "objects", "object_points", "candidates_raw")
     outputs = (TranslatedCandidateRow,)
     config_section = "translate"

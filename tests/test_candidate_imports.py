@@ -97,7 +97,8 @@ def test_bad_rows_become_error_rows_and_good_rows_are_kept(ws, tmp_path):
     assert all(r["method"] == "import" and r["n_points"] > 0 for r in rows)
 
     # The same file again adds nothing: no rows, no errors.
-    n_rows, n_err = _count(ws, "SELECT count(*) AS n FROM candidates_raw"), _count(ws, "SELECT count(*) AS n FROM errors")
+    n_rows = _count(ws, "SELECT count(*) AS n FROM candidates_raw")
+    n_err = _count(ws, "SELECT count(*) AS n FROM errors")
     again = import_candidates(ws, "model_a", [path], source="synth")
     assert again.already_imported == [str(path)] and again.imported == 0
     assert _count(ws, "SELECT count(*) AS n FROM candidates_raw") == n_rows
@@ -202,6 +203,11 @@ def test_import_marks_translate_and_downstream_stale_and_run_refines(ws, tmp_pat
     assert all(r["candidate_id"].split("|")[1] not in listed for r in capped)
     st = ws.query("SELECT max(n_surviving) AS n FROM annotation_status").to_pylist()[0]["n"]
     assert st <= 5
+
+    # A rerun of the candidates stage rewrites its own parts only: the imported rows stay.
+    before = _count(ws, "SELECT count(*) AS n FROM candidates_raw WHERE method = 'import'")
+    assert run_stages(ws, ["candidates"], force=["candidates"], workers=1).ok
+    assert _count(ws, "SELECT count(*) AS n FROM candidates_raw WHERE method = 'import'") == before > 0
 
 
 def test_cli_import_and_eval(ws, tmp_path):

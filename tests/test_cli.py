@@ -96,7 +96,8 @@ def test_export_after_run_until_rules_runs_select_first_and_reruns_it_when_stale
     toml = ws.root / "datagen.toml"
     toml.write_text(toml.read_text().replace('generator_priority = ["ransac_pca",',
                                              'generator_priority = ["prior_fit", "ransac_pca",'))
-    assert [p.stage for p in pending_stages(ws, ["select"])] == ["select"]
+    # The cap ranks by the same priority, so it is stale too.
+    assert [p.stage for p in pending_stages(ws, ["select"])] == ["cap", "select"]
     code, _, err = cli("export", "-w", ws.root, "--split", "all", "--out", tmp_path / "e3", "--workers", "1")
     assert code == EXIT_OK, err
     assert "select (stale)" in err and not pending_stages(ws, ["select"])

@@ -69,7 +69,8 @@ def test_export_loads_under_omni3d_rules(workspaces, tmp_path):
         if a["valid3D"]:
             n_valid += 1
             assert not omni3d_is_ignore(a, heights[a["image_id"]]), a
-            assert status[a["datagen_id"]]["ignore3D"] == 0 and a["source_model"] in ("ransac_pca", "prior_fit")
+            assert status[a["datagen_id"]]["ignore3D"] == 0
+            assert a["source_model"] in ("ransac_pca", "prior_fit", "mesh_complete")
         else:
             assert a["ignore3D"] == 1 and a["ignore_reasons"], a
     assert n_valid > 0 and rep.valid == n_valid

@@ -41,8 +41,10 @@ working resolution, the 2D box XYXY px and the mask at the same resolution.
    and the footprint's principal axes (stray points), their convex hull and its least-area upright
    box.
 
-Diagnostics: mirror_score, mirror_yaw_deg, mirror_offset_m, mirrored (1 when the mirror image was
-used), support_m (how far the bottom moved down), n_completed_points.
+Diagnostics: amodal (1 when a completion was used: the box may rightly project past the modal 2D
+box, so the refinement leaves the 2D terms out, :mod:`datagen.lifting.refine`), mirror_planes and
+per plane mirror<i>_yaw_deg, mirror<i>_offset_m, mirror<i>_score, support_m (how far the bottom
+moved down), frustum_gain, n_completed_points.
 """
 
 from __future__ import annotations
@@ -292,6 +294,8 @@ def fit_mesh_complete(obj: ObjectPoints, gravity: np.ndarray, ev: ViewEvidence, 
     fit = rect.box()
     fit.diagnostics["frustum_gain"] = float(grown)
     fit.diagnostics.update({
+        # Completed beyond what the camera sees: the refinement must not pull it back into the modal 2D box.
+        "amodal": float(bool(planes) or drop > 0.0),
         "mirror_planes": float(len(planes)), "support_m": drop, "n_completed_points": float(Cw.shape[0]),
         **{f"mirror{i + 1}_{k}": v for i, (th, d, sc) in enumerate(planes)
            for k, v in (("yaw_deg", float(np.degrees(th))), ("offset_m", d), ("score", sc))},

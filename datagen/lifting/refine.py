@@ -5,6 +5,11 @@ translate: only the centre moves (5³ grid + L-BFGS-B, adaptive switch to height
 refinement kept only when it lowers the loss (:func:`datagen.lifting.rotate.optimize_rotation`).
 Both compare the box with the object's points and anchors (the artifact the candidates stage
 wrote) and with its 2D box at the working resolution.
+
+An *amodal* candidate (diagnostic ``amodal`` = 1: its generator completed the object beyond what
+the camera sees, e.g. ``mesh_complete`` behind an occluder) is refined by the 3D terms alone and
+never height-scaled: the annotation's 2D box is modal (the visible part), so its projection may
+rightly exceed it, and pulling or rescaling it to that box undoes the completion.
 """
 
 from __future__ import annotations
@@ -44,8 +49,18 @@ def refine_targets(ws: Workspace, inputs: dict[str, pa.Table], source_table: str
         yield c["candidate_id"], (c, geo, box2d, *points[aid])
 
 
+def _is_amodal(candidate: dict) -> bool:
+    return dict(candidate.get("diagnostics") or {}).get("amodal", 0.0) >= 0.5
+
+
+def _for_candidate(candidate: dict, cfg: TranslateConfig) -> TranslateConfig:
+    """The translation settings a candidate is refined with: amodal ones without the 2D terms."""
+    return cfg.model_copy(update={"w_2d": 0.0, "adaptive_switch": False}) if _is_amodal(candidate) else cfg
+
+
 def translate_candidate(target: RefineTarget, cfg: TranslateConfig) -> TranslatedCandidateRow:
     c, geo, box2d, points, anchors = target
+    cfg = _for_candidate(c, cfg)
     K = np.asarray(geo["K_px"])
     res = optimize_translation(np.asarray(c["center_cam"]), np.asarray(c["dimensions"]), np.asarray(c["R_cam"]),
                                anchors, points, box2d, K, (geo["working_width"], geo["working_height"]), cfg,
@@ -62,6 +77,7 @@ def translate_candidate(target: RefineTarget, cfg: TranslateConfig) -> Translate
 
 def rotate_candidate(target: RefineTarget, cfg: RotateConfig, tcfg: TranslateConfig) -> RotatedCandidateRow:
     c, geo, box2d, points, anchors = target
+    tcfg = _for_candidate(c, tcfg)
     K = np.asarray(geo["K_px"])
     res = optimize_rotation(np.asarray(c["center_cam"]), np.asarray(c["dimensions"]), np.asarray(c["R_cam"]),
                             anchors, points, box2d, K, np.asarray(geo["gravity_cam"]), cfg, tcfg,
