@@ -5,7 +5,7 @@
 Synthesizes `--preset eval` scenes, ingests them and runs the geometry stage, then times each step
 of the CPU path for every object in one process with one BLAS thread (so "per core"):
 points (extraction + cleaning + anchors) → ransac_pca fit → translate → rotate → rules, and the
-tight_pca_baseline fit for reference. Each step runs ``--repeat`` times per object and the fastest
+tight_pca_baseline and mesh_complete fits for reference. Each step runs ``--repeat`` times per object and the fastest
 run counts, as timeit does: on a shared host single runs of the same code varied by 1.5x between
 invocations. Prints median and p90 ms per object per step, the whole
 path's median, objects/s per core, and the ratio of the whole path to the baseline.
@@ -33,6 +33,7 @@ from datagen.geometry.boxes import canonicalize  # noqa: E402
 from datagen.ingest import ingest_coco, ingest_omni3d  # noqa: E402
 from datagen.lifting import extract_object_points, fit_ransac_pca, fit_tight_pca_baseline  # noqa: E402
 from datagen.lifting.context import load_image_context, outline_shape  # noqa: E402
+from datagen.lifting.mesh_complete import fit_mesh_complete, view_evidence  # noqa: E402
 from datagen.lifting.rotate import optimize_rotation  # noqa: E402
 from datagen.lifting.translate import optimize_translation  # noqa: E402
 from datagen.store import Workspace  # noqa: E402
@@ -77,7 +78,8 @@ def main() -> None:
         by_image: dict[str, list[dict]] = {}
         for o in objects:
             by_image.setdefault(o["image_id"], []).append(o)
-        times: dict[str, list[float]] = {k: [] for k in ("points", "fit", "translate", "rotate", "rules", "baseline")}
+        times: dict[str, list[float]] = {k: [] for k in ("points", "fit", "translate", "rotate", "rules", "baseline",
+                                                          "mesh_complete")}
         rule_rows = []
         for image_id, objs in by_image.items():
             ctx = load_image_context(ws, images[image_id], geometry[image_id], objs)
@@ -104,6 +106,11 @@ def main() -> None:
                     ctx.K, ctx.gravity, r_cfg, t_cfg, size, shape))  # noqa: B023
                 _, t_base = _timed(args.repeat, lambda: fit_tight_pca_baseline(
                     ctx.depth_m, ctx.K, ctx.boxes[aid], c_cfg.tight_pca_baseline, ctx.gravity))  # noqa: B023
+                ev = view_evidence(ctx.depth_m, ctx.K, ctx.boxes[aid], ctx.masks[aid],  # noqa: B023
+                                   c_cfg.mesh_complete.claim_dilate_px)
+                _, t_mc = _timed(args.repeat, lambda: fit_mesh_complete(
+                    pts, ctx.gravity, ev, c_cfg.mesh_complete, rng_for(0, aid + "|m"), floor=ctx.floor))  # noqa: B023
+                times["mesh_complete"].append(t_mc * 1000)
                 d, R = canonicalize(ro.dimensions, ro.R)
                 rule_rows.append({
                     "candidate_id": aid, "annotation_id": aid, "image_id": image_id, "generator": "ransac_pca",
@@ -124,7 +131,7 @@ def main() -> None:
     base = np.asarray(times["baseline"])
     print(f"objects: {n} ({'box-only' if args.box_only else 'masks'}), {args.scenes} eval scenes, one core")
     print(f"{'step':<12}{'median ms':>10}{'p90 ms':>10}")
-    for k in ("points", "fit", "translate", "rotate", "rules", "baseline"):
+    for k in ("points", "fit", "translate", "rotate", "rules", "baseline", "mesh_complete"):
         v = np.asarray(times[k])
         print(f"{k:<12}{np.median(v):>10.2f}{np.percentile(v, 90):>10.2f}")
     print(f"{'whole path':<12}{np.median(path):>10.2f}{np.percentile(path, 90):>10.2f}")

@@ -2,9 +2,10 @@
 
 Among candidates that survived every filter (no failed ``filter_results`` row), excluding the
 evaluation-only generators: the first generator in ``generator_priority``, then the lowest
-optimisation loss. The default priority follows the paper's human rejection rates (RANSAC-PCA
-12.5% < SAM-3D 17.3% < LabelAny3D 21.3% < 3D-MOOD 25.7% < DetAny3D 42.9%); generators not listed
-come after, by name. An annotation with no survivor gets a row with candidate_id null and quality
+optimisation loss (the ``cap`` stage ranks the same way). Generators not listed come after, by
+name. The default priority (:data:`DEFAULT_PRIORITY`) puts the paper's five in the order of their
+human rejection rates and ours where their measured quality puts them (see :class:`SelectConfig`).
+An annotation with no survivor gets a row with candidate_id null and quality
 ``unacceptable_3d``, with the failed filters as reasons. Human and VLM selections (later stages)
 take precedence over policy rows wherever both exist (view ``selected``).
 """
@@ -19,13 +20,39 @@ from datagen.models.registry import evaluation_only_generators
 from datagen.sqltext import sql_list
 from datagen.store import Workspace
 
+DEFAULT_PRIORITY = ["ransac_pca", "prior_fit", "sam3d", "mesh_complete", "labelany3d", "3dmood", "detany3d"]
+
 
 class SelectConfig(Section):
-    """Policy selection of one candidate per annotation."""
+    """Policy selection of one candidate per annotation (and the cap's ranking).
+
+    The paper's candidate models on its human-annotated train set (Table "Pipeline validation"):
+
+    ============  ===============  ==========================
+    model         selection share  human rejection rate
+    ============  ===============  ==========================
+    SAM-3D        40.4%            17.3%
+    RANSAC-PCA    28.2%            12.5%
+    DetAny3D      14.5%            42.9%
+    LabelAny3D    13.0%            21.3%
+    3D-MOOD        3.8%            25.7%
+    ============  ===============  ==========================
+
+    The default order is ascending rejection rate: ransac_pca, sam3d, labelany3d, 3dmood, detany3d.
+    Ours are placed by a rejection rate estimated from their quality against ransac_pca, measured
+    the same way (refined boxes, ``datagen eval candidates``, three ``synth --preset eval`` seeds):
+    rejection(g) ~ 12.5% x (1 - acc(g)) / (1 - acc(ransac_pca)), acc the share with 3D IoU >= 0.25
+    or >= 0.5. ``prior_fit`` estimates below ransac_pca's 12.5% on synthetic scenes, whose sizes
+    come from the same ranges as the builtin priors (an advantage real photos do not give it), so it
+    goes right after ransac_pca rather than before; ``mesh_complete`` estimates about SAM-3D's 17%,
+    and goes right after it (the paper's measured model first on a tie), before LabelAny3D.
+    """
 
     generator_priority: list[str] = Field(
-        ["ransac_pca", "sam3d", "labelany3d", "3dmood", "detany3d", "prior_fit"],
-        description="preferred generators first (paper: ascending human rejection rate)",
+        DEFAULT_PRIORITY,
+        description="preferred generators first (paper's: ascending human rejection rate, ransac_pca 12.5%, sam3d "
+        "17.3%, labelany3d 21.3%, 3dmood 25.7%, detany3d 42.9%; ours placed by their measured quality: prior_fit "
+        "after ransac_pca, mesh_complete after sam3d); unlisted names (imports) rank last",
     )
 
 

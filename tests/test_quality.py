@@ -53,3 +53,22 @@ def test_regression_floors(evals):
 def test_prior_fit_candidates_are_reported(evals):
     pf = _row(evals["masks"], "prior_fit")
     assert pf["n"] > 0 and pf["acc25"] >= 0.75, pf
+
+
+def test_mesh_complete_on_partly_visible_objects(workspaces):
+    """Issue 15's bar (measured on three 30-scene sets, README): on objects with visibility < 0.6 the
+    share of refined mesh_complete boxes with IoU >= 0.25 beats ransac_pca's by >= 5 points. The test
+    session's set holds only ~10 such objects, so here it must not fall below ransac_pca's."""
+    ev = evaluate_candidates(workspaces["masks"], max_visibility=0.6)
+    mc, rp = _row(ev, "mesh_complete"), _row(ev, "ransac_pca")
+    assert mc["n"] >= 8 and mc["n"] == rp["n"], (mc, rp)
+    assert mc["acc25"] >= rp["acc25"], (mc, rp)
+
+
+def test_best_of_the_cpu_generators_beats_each_of_them(evals):
+    for ev in (evals["masks"], evals["box_only"]):
+        best = ev["best_of"]["rotated"]
+        for g in ("ransac_pca", "prior_fit", "mesh_complete"):
+            single = _row(ev, g)
+            assert best["median_iou"] > single["median_iou"] and best["acc25"] >= single["acc25"], (g, best, single)
+        assert ev["best_of_five"]["rotated"] == best  # three real generators: the cap keeps them all

@@ -7,9 +7,11 @@ Both compare the box with the object's points and anchors (the artifact the cand
 wrote) and with its 2D box at the working resolution.
 
 An *amodal* candidate (diagnostic ``amodal`` = 1: its generator completed the object beyond what
-the camera sees, e.g. ``mesh_complete`` behind an occluder) is refined by the 3D terms alone and
-never height-scaled: the annotation's 2D box is modal (the visible part), so its projection may
-rightly exceed it, and pulling or rescaling it to that box undoes the completion.
+the camera sees, e.g. ``mesh_complete`` behind an occluder) keeps its centre and yaw: both losses
+compare the box with the modal view (the 2D box of the visible part, the faces the points should
+touch), which a completed box rightly exceeds, so moving it towards them undoes the completion; and
+its box holds the object's points by construction. Its loss is still computed (without the 2D
+term), for the selection's tie-break.
 """
 
 from __future__ import annotations
@@ -54,8 +56,12 @@ def _is_amodal(candidate: dict) -> bool:
 
 
 def _for_candidate(candidate: dict, cfg: TranslateConfig) -> TranslateConfig:
-    """The translation settings a candidate is refined with: amodal ones without the 2D terms."""
-    return cfg.model_copy(update={"w_2d": 0.0, "adaptive_switch": False}) if _is_amodal(candidate) else cfg
+    """The translation settings a candidate is refined with: an amodal one is only scored (one grid
+    point, no optimisation, no switch, no 2D term)."""
+    if not _is_amodal(candidate):
+        return cfg
+    return cfg.model_copy(update={"w_2d": 0.0, "adaptive_switch": False, "percentile_scaling": False,
+                                  "grid_steps": 1, "max_iter": 0})
 
 
 def translate_candidate(target: RefineTarget, cfg: TranslateConfig) -> TranslatedCandidateRow:
@@ -77,6 +83,8 @@ def translate_candidate(target: RefineTarget, cfg: TranslateConfig) -> Translate
 
 def rotate_candidate(target: RefineTarget, cfg: RotateConfig, tcfg: TranslateConfig) -> RotatedCandidateRow:
     c, geo, box2d, points, anchors = target
+    if _is_amodal(c):
+        cfg = cfg.model_copy(update={"yaw_refine": False, "retranslate": "none"})
     tcfg = _for_candidate(c, tcfg)
     K = np.asarray(geo["K_px"])
     res = optimize_rotation(np.asarray(c["center_cam"]), np.asarray(c["dimensions"]), np.asarray(c["R_cam"]),
