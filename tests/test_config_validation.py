@@ -310,10 +310,12 @@ def test_defaults_validate_and_hash_exactly_as_before(tmp_path):
     assert ws.config().to_dict() == cfg.to_dict()
 
 
-# Keys a later issue replaced on purpose (old files still load: the validator migrates them).
+# Keys a later issue replaced or re-defaulted on purpose (old files still load: the validator migrates them).
 REPLACED_KEYS = {
     # issue 13: the flags became the ordered lists geometry.intrinsics_backends / gravity_backends
     "geometry": {"use_dataset_intrinsics", "use_dataset_gravity", "estimate_gravity"},
+    # issue 15: mesh_complete joins the priority, prior_fit moves by its measured quality
+    "select": {"generator_priority"},
 }
 
 

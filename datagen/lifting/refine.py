@@ -5,6 +5,13 @@ translate: only the centre moves (5³ grid + L-BFGS-B, adaptive switch to height
 refinement kept only when it lowers the loss (:func:`datagen.lifting.rotate.optimize_rotation`).
 Both compare the box with the object's points and anchors (the artifact the candidates stage
 wrote) and with its 2D box at the working resolution.
+
+An *amodal* candidate (diagnostic ``amodal`` = 1: its generator completed the object beyond what
+the camera sees, e.g. ``mesh_complete`` behind an occluder) keeps its centre and yaw: both losses
+compare the box with the modal view (the 2D box of the visible part, the faces the points should
+touch), which a completed box rightly exceeds, so moving it towards them undoes the completion; and
+its box holds the object's points by construction. Its loss is still computed (without the 2D
+term), for the selection's tie-break.
 """
 
 from __future__ import annotations
@@ -44,8 +51,22 @@ def refine_targets(ws: Workspace, inputs: dict[str, pa.Table], source_table: str
         yield c["candidate_id"], (c, geo, box2d, *points[aid])
 
 
+def _is_amodal(candidate: dict) -> bool:
+    return dict(candidate.get("diagnostics") or {}).get("amodal", 0.0) >= 0.5
+
+
+def _for_candidate(candidate: dict, cfg: TranslateConfig) -> TranslateConfig:
+    """The translation settings a candidate is refined with: an amodal one is only scored (one grid
+    point, no optimisation, no switch, no 2D term)."""
+    if not _is_amodal(candidate):
+        return cfg
+    return cfg.model_copy(update={"w_2d": 0.0, "adaptive_switch": False, "percentile_scaling": False,
+                                  "grid_steps": 1, "max_iter": 0})
+
+
 def translate_candidate(target: RefineTarget, cfg: TranslateConfig) -> TranslatedCandidateRow:
     c, geo, box2d, points, anchors = target
+    cfg = _for_candidate(c, cfg)
     K = np.asarray(geo["K_px"])
     res = optimize_translation(np.asarray(c["center_cam"]), np.asarray(c["dimensions"]), np.asarray(c["R_cam"]),
                                anchors, points, box2d, K, (geo["working_width"], geo["working_height"]), cfg,
@@ -62,6 +83,9 @@ def translate_candidate(target: RefineTarget, cfg: TranslateConfig) -> Translate
 
 def rotate_candidate(target: RefineTarget, cfg: RotateConfig, tcfg: TranslateConfig) -> RotatedCandidateRow:
     c, geo, box2d, points, anchors = target
+    if _is_amodal(c):
+        cfg = cfg.model_copy(update={"yaw_refine": False, "retranslate": "none"})
+    tcfg = _for_candidate(c, tcfg)
     K = np.asarray(geo["K_px"])
     res = optimize_rotation(np.asarray(c["center_cam"]), np.asarray(c["dimensions"]), np.asarray(c["R_cam"]),
                             anchors, points, box2d, K, np.asarray(geo["gravity_cam"]), cfg, tcfg,
