@@ -169,7 +169,8 @@ def test_a_plugins_plain_pydantic_section_refuses_unknown_keys_too(tmp_path):
     path.write_text(re.sub(r"^plugins = \[\]", f"plugins = {PLUGINS}", path.read_text(), flags=re.M)
                     + "\n[toy]\nscale = 2.0\nscal = 3.0\n")
     msg = refused(ws)
-    assert msg == f"{path}: unknown key 'scal' in [toy]; known keys: crash_marker, crash_shards, delay_s, scale"
+    assert msg == (f"{path}: unknown key 'scal' in [toy]; known keys: crash_marker, crash_shards, delay_s, scale, "
+                   "transient_kind, transient_marker")
 
 
 # -- unknown keys and sections ------------------------------------------------------------------------
@@ -314,8 +315,10 @@ def test_defaults_validate_and_hash_exactly_as_before(tmp_path):
 REPLACED_KEYS = {
     # issue 13: the flags became the ordered lists geometry.intrinsics_backends / gravity_backends
     "geometry": {"use_dataset_intrinsics", "use_dataset_gravity", "estimate_gravity"},
-    # issue 15: mesh_complete joins the priority, prior_fit moves by its measured quality
+    # issue 15: mesh_complete joins the priority and the default generators, prior_fit moves by its
+    # measured quality, the evaluation-only tight_pca_baseline runs only where listed
     "select": {"generator_priority"},
+    "candidates": {"generators"},
 }
 
 

@@ -101,6 +101,9 @@ __all__ = [
 ]
 
 
+TILT_FLOOR_VIEW_M = 4.0  # the shallowest room is 4.5 m deep (scene.sample_scene)
+
+
 def generate_scenes(
     out_dir: Path,
     n_scenes: int,
@@ -124,13 +127,16 @@ def generate_scenes(
 
     ``camera_tilt_deg`` D: cameras with roll and pitch drawn uniformly in [-D, D] degrees about level
     (instead of the preset's pitch range and roll), e.g. to measure gravity estimators; the GT K,
-    gravity and depth stay exact. The preset in the summary records the ranges used.
+    gravity and depth stay exact. A pose whose bottom row meets the floor farther than
+    TILT_FLOOR_VIEW_M (or not at all: tilted up at walls and ceiling, where no object can stand) is
+    drawn again, since every image of a detection dataset shows objects. The preset in the summary
+    records the ranges used.
     """
     if camera_tilt_deg is not None:
         if not 0.0 <= camera_tilt_deg < 90.0:
             raise ValueError(f"camera_tilt_deg must be in [0, 90), got {camera_tilt_deg}")
         base = get_preset(preset if preset is not None or not sparse_depth else "lidar")
         preset = dataclasses.replace(base, pitch_deg=(-float(camera_tilt_deg), float(camera_tilt_deg)),
-                                     roll_deg=float(camera_tilt_deg))
+                                     roll_deg=float(camera_tilt_deg), floor_view_max_m=TILT_FLOOR_VIEW_M)
     return write_dataset(Path(out_dir), n_scenes, seed, sparse_depth=sparse_depth, preset=preset,
                          width=width, height=height)

@@ -176,6 +176,10 @@ class SynthPreset:
     camera_height_m: tuple[float, float] = (1.0, 1.8)
     pitch_deg: tuple[float, float] = (5.0, 30.0)
     roll_deg: float = 5.0
+    # A camera whose bottom image row meets the floor farther than this (m), or not at all, is drawn
+    # again: it would see only walls and ceiling, and a photo in a detection dataset shows its objects
+    # (set by camera_tilt_deg, whose upward pitches otherwise give object-less frames). None: no check.
+    floor_view_max_m: float | None = None
     yaw_deg: float = 20.0
     focal_ratio: tuple[float, float] = (0.8, 1.2)
     principal_jitter: float = 0.02

@@ -99,8 +99,12 @@ def camera_rotation(yaw_deg: float, pitch_deg: float, roll_deg: float) -> np.nda
     return np.stack([x, y, z], -1)
 
 
+CAMERA_REDRAWS = 100  # pose draws per camera when the preset asks for a floor in view
+
+
 def sample_camera(rng: Rng, preset: SynthPreset, width: int, height: int) -> Camera:
-    """Random pose and intrinsics within the preset's ranges."""
+    """Random pose and intrinsics within the preset's ranges. With ``preset.floor_view_max_m``, the
+    pose (pitch, roll, yaw) is drawn again until the bottom row's centre meets the floor within it."""
     h = rng.uniform(*preset.camera_height_m)
     pitch = rng.uniform(*preset.pitch_deg)
     roll = rng.uniform(-preset.roll_deg, preset.roll_deg)
@@ -109,8 +113,23 @@ def sample_camera(rng: Rng, preset: SynthPreset, width: int, height: int) -> Cam
     cx = (width - 1) / 2 + (preset.principal_offset[0] + rng.uniform(-1, 1) * preset.principal_jitter) * width
     cy = (height - 1) / 2 + (preset.principal_offset[1] + rng.uniform(-1, 1) * preset.principal_jitter) * height
     K = np.array([[f, 0.0, cx], [0.0, f, cy], [0.0, 0.0, 1.0]])
-    return Camera(K, camera_rotation(yaw, pitch, roll), np.array([0.0, 0.0, h]), width, height,
-                  float(pitch), float(roll), float(yaw))
+
+    def make() -> Camera:
+        return Camera(K, camera_rotation(yaw, pitch, roll), np.array([0.0, 0.0, h]), width, height,
+                      float(pitch), float(roll), float(yaw))
+
+    cam = make()
+    if preset.floor_view_max_m is None:
+        return cam
+    for _ in range(CAMERA_REDRAWS):
+        if _ground_distance(cam, cx, height - 1) <= preset.floor_view_max_m:
+            return cam
+        pitch = rng.uniform(*preset.pitch_deg)
+        roll = rng.uniform(-preset.roll_deg, preset.roll_deg)
+        yaw = rng.uniform(-preset.yaw_deg, preset.yaw_deg)
+        cam = make()
+    raise ValueError(f"synth preset: no camera pose in {CAMERA_REDRAWS} draws sees the floor within "
+                     f"{preset.floor_view_max_m} m (pitch_deg {preset.pitch_deg}, roll_deg {preset.roll_deg})")
 
 
 @dataclass
