@@ -40,7 +40,7 @@ import pyarrow as pa
 
 from datagen.console import count_progress
 from datagen.geometry.boxes import box_corners
-from datagen.geometry.camera import default_intrinsics, project_boxes, scale_intrinsics
+from datagen.geometry.camera import default_intrinsics, project_boxes, resize_nearest, scale_intrinsics
 from datagen.ingest.sources import dataset_ids
 from datagen.store import Workspace
 from schemas import arrow_schema
@@ -126,7 +126,7 @@ SELECT x.annotation_id, x.ann_int_id, e.int_id AS image_int_id, i.width, i.heigh
        a.category_id, a.bbox_xyxy, a.iscrowd, a.mask_rle, a.source,
        st.ignore3D, st.reasons, st.method, st.quality, st.candidate_id,
        cand.generator, cand.center_cam, cand.dimensions, cand.R_cam, cand.occlusion_ratio, cand.n_points,
-       g.K_px AS K_work, g.working_width
+       g.K_px AS K_work, g.working_width, g.working_height
 FROM export_ann x
 JOIN annotations a USING (annotation_id)
 JOIN export_image_ids e ON e.image_id = x.image_id
@@ -152,7 +152,7 @@ SELECT x.annotation_id, x.ann_int_id, e.int_id AS image_int_id, i.width, i.heigh
        'gt' AS method, NULL AS quality, CASE WHEN o.gt_box3d IS NOT NULL THEN 'gt' END AS candidate_id,
        'ground_truth' AS generator, o.gt_box3d.center_cam AS center_cam, o.gt_box3d.dimensions AS dimensions,
        o.gt_box3d.R_cam AS R_cam, 1.0 - coalesce(o.gt_box3d.visibility, 1.0) AS occlusion_ratio,
-       p.n_points, g.K_px AS K_work, g.working_width
+       p.n_points, g.K_px AS K_work, g.working_width, g.working_height
 FROM export_ann x
 JOIN annotations a USING (annotation_id)
 JOIN export_image_ids e ON e.image_id = x.image_id
@@ -172,11 +172,15 @@ ANN_CHUNK = 250_000
 def original_K(row: dict[str, Any]) -> np.ndarray:
     """K of the original image: the geometry stage's (the dataset's, EXIF or default) scaled back to the
     original resolution; the default when the image has no geometry row."""
-    return original_Ks([row.get("K_work")], [row.get("working_width")], [row["width"]], [row["height"]])[0]
+    return original_Ks([row.get("K_work")], [row.get("working_width")], [row["width"]], [row["height"]],
+                       [row.get("working_height")])[0]
 
 
-def original_Ks(K_work: list, working_width: list, width: list, height: list) -> np.ndarray:
-    """Batch of :func:`original_K`: lists of length B -> (B, 3, 3)."""
+def original_Ks(K_work: list, working_width: list, width: list, height: list,
+                working_height: list | None = None) -> np.ndarray:
+    """Batch of :func:`original_K`: lists of length B -> (B, 3, 3). The working resolution scales each axis
+    by its own factor (an SR image capped at a long edge rounds its sides separately); without
+    ``working_height`` (or where it is missing) the height scales like the width."""
     w = np.asarray(width, dtype=np.float64)
     h = np.asarray(height, dtype=np.float64)
     out = default_intrinsics(1, 1)[None].repeat(len(w), 0)
@@ -184,9 +188,15 @@ def original_Ks(K_work: list, working_width: list, width: list, height: list) ->
     out[:, 0, 0], out[:, 1, 1], out[:, 0, 2], out[:, 1, 2] = f, f, (w - 1) / 2, (h - 1) / 2
     have = np.array([k is not None for k in K_work], dtype=bool)
     if have.any():
-        Kw = np.asarray([K_work[i] for i in np.flatnonzero(have)], dtype=np.float64)
-        s = np.asarray([working_width[i] for i in np.flatnonzero(have)], dtype=np.float64) / w[have]
-        out[have] = scale_intrinsics(Kw, 1.0 / s, 1.0 / s)
+        idx = np.flatnonzero(have)
+        Kw = np.asarray([K_work[i] for i in idx], dtype=np.float64)
+        sx = np.asarray([working_width[i] for i in idx], dtype=np.float64) / w[have]
+        sy = sx.copy()
+        if working_height is not None:
+            wh = np.asarray([np.nan if working_height[i] is None else working_height[i] for i in idx],
+                            dtype=np.float64) / h[have]
+            sy = np.where(np.isfinite(wh), wh, sx)
+        out[have] = scale_intrinsics(Kw, 1.0 / sx, 1.0 / sy)
     return out
 
 
@@ -258,7 +268,8 @@ def annotation_records(batch: pa.RecordBatch) -> Iterator[dict[str, Any]]:
         dims = np.array([rows[i]["dimensions"] for i in idx], dtype=np.float64)
         R = np.array([rows[i]["R_cam"] for i in idx], dtype=np.float64)
         K = original_Ks([rows[i]["K_work"] for i in idx], [rows[i]["working_width"] for i in idx],
-                        [rows[i]["width"] for i in idx], [rows[i]["height"] for i in idx])
+                        [rows[i]["width"] for i in idx], [rows[i]["height"] for i in idx],
+                        [rows[i]["working_height"] for i in idx])
         sizes = np.array([[rows[i]["width"], rows[i]["height"]] for i in idx], dtype=np.float64)
         p = project_boxes(center, dims, R, K, sizes)
         # Lists built once per batch: numpy -> Python conversion per row is what made export slow.
@@ -395,7 +406,8 @@ def export_split(ws: Workspace, split: str, out_dir: Path, fmt: str = "omni3d", 
             for batch in _batches(con, IMAGES_SQL, ticks.images):
                 rows = batch.to_pylist()
                 Ks = original_Ks([r["K_work"] for r in rows], [r["working_width"] for r in rows],
-                                 [r["width"] for r in rows], [r["height"] for r in rows]).tolist()
+                                 [r["width"] for r in rows], [r["height"] for r in rows],
+                                 [r["working_height"] for r in rows]).tolist()
                 for r, K in zip(rows, Ks, strict=True):
                     w.write({"id": r["int_id"], "dataset_id": ids.get(r["source"], -1),
                              "dataset_name": r["source"], "file_path": _image_path(r, out_dir,
@@ -435,15 +447,16 @@ def _image_path(r: dict, out_dir: Path, copy: bool) -> str:
 
 
 def _write_depth(ws: Workspace, r: dict, folder: Path, dataset_id: int) -> None:
-    import cv2
-
+    """The depth map at the original image's size: nearest neighbour under the pixel-centre convention
+    (:func:`resize_nearest`), so a map at an integer multiple of it (a super-resolved working
+    resolution) comes back exactly."""
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / f"{dataset_id}_{r['int_id']}.npz"
     if path.exists():
         return
     d = np.load(ws.abspath(r["depth_artifact"]))
     if d.shape != (r["height"], r["width"]):
-        d = cv2.resize(d, (r["width"], r["height"]), interpolation=cv2.INTER_NEAREST)
+        d = resize_nearest(d, (r["width"], r["height"]))
     tmp = folder / f".{path.stem}.partial.npz"
     np.savez_compressed(tmp, depth=(d * 1000.0).astype(np.float32))
     tmp.replace(path)

@@ -31,6 +31,7 @@ from datagen.geometry.camera import (
     near_plane_cut,
     project_boxes,
     project_points,
+    resize_nearest,
     scale_boxes_xyxy,
     scale_intrinsics,
 )
@@ -85,6 +86,7 @@ __all__ = [
     "project_boxes",
     "corners_to_xyxy",
     "project_points",
+    "resize_nearest",
     "quat_to_matrix",
     "roll_pitch_from_gravity",
     "rot_y",

@@ -28,6 +28,7 @@ __all__ = [
     "near_plane_cut",
     "project_boxes",
     "project_points",
+    "resize_nearest",
     "scale_boxes_xyxy",
     "scale_intrinsics",
 ]
@@ -247,6 +248,26 @@ def scale_boxes_xyxy(boxes_xyxy: np.ndarray, sx: float | np.ndarray, sy: float |
     s = np.stack(np.broadcast_arrays(np.asarray(sx, np.float64), np.asarray(sy, np.float64)), -1)
     s = np.concatenate([s, s], -1)
     return (b + 0.5) * s - 0.5
+
+
+def resize_nearest(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """``image`` (h, w) or (h, w, c) resized to ``size`` = (w', h') by nearest neighbour under the
+    pixel-centre convention: output pixel (i, j) takes the input pixel whose area holds its centre,
+    ((i + 0.5) w / w' - 0.5, (j + 0.5) h / h' - 0.5) rounded; for an integer upscale by f, each input
+    pixel becomes an f x f block. Masks (as uint8) and depth maps (no value blends into another); the
+    mapping :func:`scale_intrinsics` and :func:`scale_boxes_xyxy` apply. (OpenCV's INTER_NEAREST is
+    off by up to half an input pixel; INTER_NEAREST_EXACT is this one.)"""
+    import cv2
+
+    a = np.asarray(image)
+    w, h = int(size[0]), int(size[1])
+    if a.shape[1] == w and a.shape[0] == h:
+        return a
+    dtype = a.dtype
+    if dtype == np.bool_:
+        a = a.astype(np.uint8)
+    out = cv2.resize(a, (w, h), interpolation=cv2.INTER_NEAREST_EXACT)
+    return out.astype(dtype, copy=False) if dtype == np.bool_ else out
 
 
 def default_intrinsics(width: int, height: int) -> np.ndarray:

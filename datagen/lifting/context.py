@@ -1,6 +1,6 @@
 """What the generators of one image share, and the candidate rows they become.
 
-Everything here is at the image's working resolution (the depth map's, recorded in ``geometry``):
+Everything here is at the image's working resolution (recorded in ``geometry``: the SR image's, else the depth map's):
 2D boxes (XYXY px) and masks are rescaled from the original image; ``K`` (3, 3) maps camera
 points (metres, x right, y down, z forward) to working pixels.
 """
@@ -10,12 +10,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-import cv2
 import numpy as np
 from pydantic import BaseModel
 
 from datagen.geometry.boxes import canonicalize
-from datagen.geometry.camera import scale_boxes_xyxy
+from datagen.geometry.camera import resize_nearest, scale_boxes_xyxy
 from datagen.ingest.masks import decode_mask
 from datagen.lifting.object_points import ObjectPoints
 from datagen.lifting.points_artifact import load_object_points, save_points_artifact
@@ -64,11 +63,9 @@ class ObjectTarget:
 
 
 def mask_at(rle: str, height: int, width: int, out_w: int, out_h: int) -> np.ndarray:
-    """COCO compressed RLE at (height, width) -> bool mask (out_h, out_w), nearest-neighbour resized."""
-    m = decode_mask(rle, height, width)
-    if (width, height) != (out_w, out_h):
-        m = cv2.resize(m.astype(np.uint8), (out_w, out_h), interpolation=cv2.INTER_NEAREST).astype(bool)
-    return m
+    """COCO compressed RLE at (height, width) -> bool mask (out_h, out_w), nearest-neighbour resized under
+    the pixel-centre convention (:func:`resize_nearest`: an integer upscale by f makes f x f blocks)."""
+    return resize_nearest(decode_mask(rle, height, width).astype(bool), (out_w, out_h))
 
 
 def load_image_context(ws: Workspace, image: dict, geometry: dict, objects: list[dict]) -> ImageContext:
