@@ -178,6 +178,9 @@ def _run(ws: Workspace, stages: list[str], set_, force_stages, executor, workers
     for s in report.stages:
         for w in s.warnings:
             err_console.print(f"  {s.stage}: warning: {w}", markup=False, highlight=False)
+        if s.loads:
+            loads = ", ".join(f"{b} x{n}" for b, n in sorted(s.loads.items()))
+            out.print(f"  {s.stage}: model loads: {loads}", markup=False, highlight=False)
         for line in s.summary.get("lines", []):
             out.print(f"  {s.stage}: {line}", markup=False, highlight=False)
     outcome = run_outcome(report, error_kinds(ws, empty_stages(report)))
@@ -301,7 +304,8 @@ def filter_(
 
 @app.command()
 def status(workspace: WorkspaceOpt = None, set_: SetOpt = None, as_json: JsonOpt = False) -> None:
-    """Per stage: shards done / failed / stale / missing, rows and errors (stale: against the config with --set).
+    """Per stage: shards done / failed / stale / missing, rows, errors and model loads (stale: against the config
+    with --set).
 
     Example: datagen status -w ws --set translate.grid_steps=7
     """

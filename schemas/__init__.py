@@ -25,9 +25,11 @@ from schemas.core import (
     check_source_name,
 )
 from schemas.geometry import GeometryRow
+from schemas.loads import BackendLoadRow
 from schemas.priors import PriorOrigin, SizeClass, SizePriorRow  # noqa: F401
 from schemas.sampling import SplitCategoryRow  # noqa: F401
 from schemas.selection import Quality, SelectionMethod, SelectionRow, SplitRow
+from schemas.superres import SuperResRow
 
 __all__ = [
     "Quality",
@@ -42,6 +44,7 @@ __all__ = [
     "TranslatedCandidateRow",
     "TABLES",
     "AnnotationRow",
+    "BackendLoadRow",
     "CategorySourceRow",
     "ErrorRow",
     "GTBox3D",
@@ -55,6 +58,7 @@ __all__ = [
     "SourceRow",
     "check_source_name",
     "StageRunRow",
+    "SuperResRow",
     "arrow_schema",
     "columns_to_table",
     "rows_to_table",

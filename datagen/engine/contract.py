@@ -55,9 +55,20 @@ class RowError(Exception):
 
 @dataclass(frozen=True)
 class Resources:
+    """What one worker needs: CPU cores, GPUs (a stage with gpus >= 1 runs one worker per GPU, its
+    model loaded once per worker), memory in GB."""
+
     cpus: float = 1.0
     gpus: float = 0.0
     memory_gb: float = 0.0
+
+    @staticmethod
+    def union(items: Iterable[Resources]) -> Resources:
+        """What a worker running all of ``items`` at once needs: the most of each (one model at a time)."""
+        items = list(items)
+        if not items:
+            return Resources()
+        return Resources(max(r.cpus for r in items), max(r.gpus for r in items), max(r.memory_gb for r in items))
 
 
 @dataclass(frozen=True)
@@ -99,6 +110,12 @@ class Stage:
     def section(self, config: Config) -> BaseModel | None:
         return config[self.config_section] if self.config_section else None
 
+    @classmethod
+    def resources_for(cls, config: Config) -> Resources:
+        """What one worker of this stage needs under ``config``: a stage whose backends are chosen in
+        its config answers with theirs (a GPU model makes it a GPU stage); default ``resources``."""
+        return cls.resources
+
 
 class ShardStage(Stage):
     """``ws`` is set by the engine before ``setup``: stages write artifacts through it.
@@ -117,6 +134,11 @@ class ShardStage(Stage):
 
     def setup(self, config: Config) -> None:
         """Run once per worker before any shard (load a model)."""
+
+    def backends_in_use(self) -> list[Any]:
+        """The backends ``setup`` set up (:class:`datagen.models.base.Backend`): the engine records the
+        loads of those that hold a model (table ``backend_loads``)."""
+        return []
 
     def groups(self, inputs: dict[str, Any], config: Config) -> Iterable[tuple[str, Any]]:
         """Split a shard's input tables into work groups: (key, group). Default: one group per item."""

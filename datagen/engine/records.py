@@ -17,6 +17,8 @@ from __future__ import annotations
 import datetime as dt
 import hashlib
 import json
+import os
+import socket
 import time
 import traceback
 from dataclasses import dataclass
@@ -24,7 +26,7 @@ from typing import Any
 
 from datagen.engine.contract import TABLE_SHARD, ShardStage, error_of, get_stage
 from datagen.store import Workspace, shard_part_name
-from schemas import ErrorRow, Row, StageRunRow, rows_to_table
+from schemas import BackendLoadRow, ErrorRow, Row, StageRunRow, rows_to_table
 
 
 def fingerprint(*parts: Any) -> str:
@@ -42,6 +44,7 @@ class ShardOutcome:
     seconds: float
     message: str | None = None
     warnings: tuple[str, ...] = ()
+    loads: tuple[str, ...] = ()  # model backends (kind.name) this shard's worker loaded to run it
 
 
 # One set-up stage per (stage, workspace, config) and process: a worker keeps its loaded model
@@ -49,15 +52,30 @@ class ShardOutcome:
 _WORKER_STAGES: dict[str, ShardStage] = {}
 
 
-def _stage_instance(ws: Workspace, stage_name: str, config) -> ShardStage:
+def _stage_instance(ws: Workspace, stage_name: str, config, shard: int) -> tuple[ShardStage, tuple[str, ...]]:
+    """The set-up stage of this process, and the model backends (``kind.name``) that setting it up
+    loaded now (none when it was set up before): recorded with ``shard`` in ``backend_loads``."""
     cache_key = f"{stage_name}|{ws.root}|{fingerprint(config.to_dict())}"
     stage = _WORKER_STAGES.get(cache_key)
+    loads: list[BackendLoadRow] = []
     if stage is None:
+        t0 = time.perf_counter()
         stage = get_stage(stage_name)()  # type: ignore[assignment]
         stage.ws = ws
         stage.setup(config)
+        seconds = round(time.perf_counter() - t0, 4)
+        worker = f"{socket.gethostname()}:{os.getpid()}"
+        loads = [BackendLoadRow(stage=stage_name, shard=shard, backend=f"{b.kind}.{b.name}", worker=worker,
+                                device=str(getattr(b, "device", "cpu")), seconds=seconds)
+                 for b in stage.backends_in_use() if getattr(b, "holds_model", False)]
         _WORKER_STAGES[cache_key] = stage
-    return stage
+    # This shard's part says what its run loaded: rewritten (or removed) on every run of the shard.
+    part = shard_part_name(stage_name, shard)
+    if loads:
+        ws.write_part("backend_loads", part, rows_to_table(BackendLoadRow, loads))
+    else:
+        ws.remove_parts("backend_loads", part)
+    return stage, tuple(r.backend for r in loads)
 
 
 def execute_shard(ws_root: str, stage_name: str, shard: int, overrides: list[str], input_key: str) -> ShardOutcome:
@@ -65,8 +83,9 @@ def execute_shard(ws_root: str, stage_name: str, shard: int, overrides: list[str
     ws = Workspace.open(ws_root)
     config = ws.config(overrides)
     t0 = time.perf_counter()
+    loads: tuple[str, ...] = ()
     try:
-        stage = _stage_instance(ws, stage_name, config)
+        stage, loads = _stage_instance(ws, stage_name, config, shard)
         inputs = {t: ws.read_shard(t, shard) for t in stage.inputs}
         out_rows: dict[type[Row], list[Row]] = {m: [] for m in stage.outputs}
         errors: list[ErrorRow] = []
@@ -89,12 +108,12 @@ def execute_shard(ws_root: str, stage_name: str, shard: int, overrides: list[str
         warnings = tuple(stage.warnings)
         record_run(ws, stage_name, shard, "ok", input_key, n_rows, len(errors), seconds,
                    ("warning: " + "; ".join(warnings)) if warnings else None)
-        return ShardOutcome(stage_name, shard, True, n_rows, len(errors), seconds, warnings=warnings)
+        return ShardOutcome(stage_name, shard, True, n_rows, len(errors), seconds, warnings=warnings, loads=loads)
     except Exception as e:  # noqa: BLE001 - a crashed shard is recorded, the others go on
         seconds = time.perf_counter() - t0
         msg = short_exception(e, with_trace=True)
         record_run(ws, stage_name, shard, "failed", input_key, 0, 0, seconds, msg)
-        return ShardOutcome(stage_name, shard, False, 0, 0, seconds, msg)
+        return ShardOutcome(stage_name, shard, False, 0, 0, seconds, msg, loads=loads)
 
 
 def _error_row(stage_name: str, shard: int, err) -> ErrorRow:

@@ -34,6 +34,7 @@ class StageReport:
     failures: list[str] = field(default_factory=list)
     summary: dict[str, Any] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)  # each once, in the order first seen
+    loads: dict[str, int] = field(default_factory=dict)  # model backend (kind.name) -> workers that loaded it
 
 
 @dataclass
@@ -122,6 +123,8 @@ def run_stages(
                         rep.rows += outcome.rows
                         rep.errors += outcome.errors
                         rep.warnings.extend(w for w in outcome.warnings if w not in rep.warnings)
+                        for b in outcome.loads:
+                            rep.loads[b] = rep.loads.get(b, 0) + 1
                         if not outcome.ok:
                             rep.shards_failed += 1
                             rep.failures.append(f"{name} shard {outcome.shard}: {outcome.message}")
@@ -136,14 +139,20 @@ def run_stages(
 
 
 def stage_status(ws: Workspace, overrides: list[str] | None = None) -> list[dict[str, Any]]:
-    """Per stage: shards done / failed / stale / missing, rows and errors (for `datagen status`)."""
+    """Per stage: shards done / failed / stale / missing, rows, errors and the model loads behind its
+    shards (``backend x n``: n workers loaded that backend; for `datagen status`)."""
     config = ws.config(overrides)
     planner = Planner(ws, config)
     con = ws.connect()
     try:
         err_counts = dict(con.execute("SELECT stage, count(*) FROM errors GROUP BY stage").fetchall())
+        load_rows = con.execute("SELECT stage, backend, count(*) FROM backend_loads GROUP BY ALL "
+                                "ORDER BY stage, backend").fetchall()
     finally:
         con.close()
+    loads: dict[str, list[str]] = {}
+    for stage_name, backend, n in load_rows:
+        loads.setdefault(stage_name, []).append(f"{backend} x{n}")
     out = []
     for name in pipeline_order(config):
         recs = planner.records(name)
@@ -158,5 +167,7 @@ def stage_status(ws: Workspace, overrides: list[str] | None = None) -> list[dict
             **counts,
             "rows": int(sum(r["rows"] for s, r in recs.items() if s in states and r["status"] == "ok")),
             "errors": int(err_counts.get(name, 0)),
+            # model loads behind the current shards (one per worker that set the stage up)
+            "model_loads": ", ".join(loads.get(name, [])),
         })
     return out

@@ -70,10 +70,24 @@ class Backend:
     checkpoint_keys: ClassVar[tuple[str, ...]] = ()  # config keys naming local checkpoint paths
     implemented: ClassVar[bool] = True
     needs_rgb: ClassVar[bool] = False  # the batched call reads the image's pixels (ImageInput.rgb)
+    # ``setup()`` loads a model: the engine counts these loads (table ``backend_loads``, ``datagen status``).
+    holds_model: ClassVar[bool] = False
+    device: str = "cpu"  # where the loaded model runs (set by ``setup``): cpu, cuda, cuda:N, vulkan:N
 
     def __init__(self, settings: BaseModel | None = None, ws: Workspace | None = None):
         self.settings = settings if settings is not None else self.config_model()
         self.ws = ws
+
+    @classmethod
+    def resources_for(cls, settings: BaseModel | None = None) -> Resources:
+        """What one worker running this backend needs with these settings. Default: ``resources``; a
+        GPU model set to ``device = "cpu"`` needs no GPU (:func:`gpu_resources`)."""
+        return cls.resources
+
+    @property
+    def batch_size(self) -> int:
+        """Images per batched model call: the ``batch_size`` of its settings, 1 where it has none."""
+        return max(1, int(getattr(self.settings, "batch_size", 1) or 1))
 
     @classmethod
     def section_key(cls) -> str:
@@ -115,6 +129,18 @@ class Backend:
         self.require_ready()
 
 
+def gpu_resources(settings: BaseModel | None, gpus: float = 1.0, cpus: float = 1.0) -> Resources:
+    """Resources of a GPU model backend: ``gpus`` GPUs unless its settings say ``device = "cpu"``."""
+    device = str(getattr(settings, "device", "auto") or "auto")
+    return Resources(cpus=cpus, gpus=0.0 if device == "cpu" else gpus)
+
+
+def in_batches(items: list[Any], size: int) -> list[list[Any]]:
+    """``items`` cut into consecutive batches of at most ``size`` (a model backend's ``batch_size``)."""
+    size = max(1, int(size))
+    return [items[i:i + size] for i in range(0, len(items), size)]
+
+
 # -- geometry ------------------------------------------------------------------------------------
 @dataclass
 class DepthOutput:
@@ -133,12 +159,18 @@ class ImageInput:
     """One image as the geometry backends see it. ``rgb`` (H, W, 3) uint8 at the original
     resolution, or None when no configured backend needs pixels; ``row`` the image's facts (images
     row merged with its sources' K, gravity, depth path); sizes are those of the original image.
-    ``depth`` is what the depth backend gave, set before the intrinsics and gravity backends run."""
+    ``depth`` is what the depth backend gave, set before the intrinsics and gravity backends run.
+
+    With a super-resolved image (stage ``superres``), ``rgb`` is that image (same field of view,
+    ``work_wh`` pixels) and ``work_wh`` = (w, h) is the working resolution the stage fixes: a depth
+    backend that computes depth from the pixels gives it at that size (others are resized to it).
+    None: the depth backend's own resolution is the working one."""
 
     image_id: str
     row: dict[str, Any]
     rgb: np.ndarray | None = None
     depth: DepthOutput | None = None
+    work_wh: tuple[int, int] | None = None
 
 
 @dataclass
@@ -188,11 +220,17 @@ class GravityBackend(Backend):
 
 
 class SuperResBackend(Backend):
+    """Super-resolution: more pixels over the same field of view. ``scale`` is the model's own factor
+    (Real-ESRGAN x4plus: 4), None where any factor works (a resampling filter)."""
+
     kind = "superres"
     stage = "superres"
+    scale: ClassVar[int | None] = None
 
-    def upscale(self, images: list[np.ndarray]) -> list[np.ndarray]:
-        """(H, W, 3) uint8 images -> (H*f, W*f, 3) uint8."""
+    def upscale(self, images: list[np.ndarray], sizes: list[tuple[int, int]]) -> list[np.ndarray]:
+        """(H, W, 3) uint8 RGB images -> each (h, w, 3) uint8 RGB at its ``sizes`` entry (w, h), every
+        size at least the input's. A model runs at its own ``scale`` and its output is resampled to
+        the size (:func:`datagen.models.superres.resample_to`)."""
         raise NotImplementedError
 
 

@@ -10,7 +10,8 @@ Per batch of images: each RGB image is resized (area / bilinear) so that its lon
 ``MoGeModel.infer`` on ``device`` (``auto``: the GPU when torch sees one, else the CPU; fp16 on the GPU
 only). MoGe-2 returns a metric point map, its depth z (metres) and a validity mask; pixels outside the
 mask (or with a non-finite or non-positive depth) become 0, "no value". The depth is resized (nearest
-neighbour, so no invalid pixel bleeds into a valid one) to the working resolution: the original image
+neighbour, so no invalid pixel bleeds into a valid one) to the working resolution: the super-resolved
+image's size when stage ``superres`` made one (``ImageInput.work_wh``), else the original image
 scaled to a long edge of at most ``working_long_edge``. MoGe-2's intrinsics are normalised (focal
 over the image width / height, principal point at 0.5 with pixel centres at (i + 0.5) / W); the K it
 implies at the working resolution, K = [[fx W, 0, cx W - 0.5], [0, fy H, cy H - 0.5], [0, 0, 1]], is
@@ -26,7 +27,8 @@ import numpy as np
 from pydantic import Field
 
 from datagen.config import Config, Section
-from datagen.models.base import DepthBackend, DepthOutput, ImageInput
+from datagen.engine.contract import Resources
+from datagen.models.base import DepthBackend, DepthOutput, ImageInput, gpu_resources
 
 
 class MoGe2Settings(Section):
@@ -40,6 +42,7 @@ class MoGe2Settings(Section):
     resolution_level: int = Field(9, ge=0, le=9, description="MoGe's token budget: 0 = fewest tokens, 9 = most")
     device: str = Field("auto", description="auto (cuda when available, else cpu) | cpu | cuda | cuda:N")
     precision: Literal["auto", "fp32", "fp16"] = Field("auto", description="auto = fp16 on a GPU, fp32 on the CPU")
+    batch_size: int = Field(8, gt=0, description="images per model call (of one input size)")
 
 
 def working_size(width: int, height: int, long_edge: int) -> tuple[int, int]:
@@ -111,9 +114,14 @@ class MoGe2Depth(DepthBackend):
     requires = ("torch", "moge", "utils3d", "huggingface_hub")
     checkpoint_keys = ("checkpoint",)
     needs_rgb = True
+    holds_model = True
 
     model: Any
     device: str
+
+    @classmethod
+    def resources_for(cls, settings=None) -> Resources:
+        return gpu_resources(settings)
 
     def checkpoint_path(self) -> Path:
         p = Path(self.settings.checkpoint)  # type: ignore[attr-defined]
@@ -154,7 +162,8 @@ class MoGe2Depth(DepthBackend):
             K_norm = res["intrinsics"].float().cpu().numpy()
             for j, i in enumerate(idx):
                 row = images[i].row
-                ww, wh = working_size(row["width"], row["height"], s.working_long_edge)
+                # The stage's working resolution (the SR image's) when it fixes one, else ours.
+                ww, wh = images[i].work_wh or working_size(row["width"], row["height"], s.working_long_edge)
                 d = depth_to_working(depth[j], None if mask is None else mask[j], ww, wh)
                 out[i] = DepthOutput(d, intrinsics_px(K_norm[j], ww, wh))
         return out  # type: ignore[return-value]

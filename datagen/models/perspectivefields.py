@@ -27,8 +27,9 @@ import numpy as np
 from pydantic import Field
 
 from datagen.config import Config, Section
+from datagen.engine.contract import Resources
 from datagen.geometry.gravity import gravity_from_roll_pitch
-from datagen.models.base import GravityBackend, GravityOutput, ImageInput
+from datagen.models.base import GravityBackend, GravityOutput, ImageInput, gpu_resources
 
 
 class PerspectiveFieldsSettings(Section):
@@ -39,6 +40,7 @@ class PerspectiveFieldsSettings(Section):
                          "checkpoint (picks its config)")
     device: str = Field("auto", description="auto (cuda when available, else cpu) | cpu | cuda | cuda:N")
     confidence: float = Field(0.8, ge=0, le=1, description="confidence of its answers (the model gives none)")
+    batch_size: int = Field(8, gt=0, description="images per model call")
 
 
 def perspectivefields_input(rgb: np.ndarray, resize_hw: tuple[int, int], input_format: str) -> dict[str, Any]:
@@ -96,8 +98,13 @@ class PerspectiveFieldsGravity(GravityBackend):
     requires = ("torch", "perspective2d")
     checkpoint_keys = ("checkpoint",)
     needs_rgb = True
+    holds_model = True
 
     model: Any
+
+    @classmethod
+    def resources_for(cls, settings=None) -> Resources:
+        return gpu_resources(settings)
 
     def setup(self, config: Config) -> None:
         super().setup(config)
@@ -117,8 +124,8 @@ class PerspectiveFieldsGravity(GravityBackend):
         missing, _ = model.load_state_dict(state, strict=False)
         if any(k.startswith("param_net") for k in missing):
             raise ValueError(f"{path}: no ParamNet weights for {s.version!r} ({len(missing)} missing)")
-        device = ("cuda" if torch.cuda.is_available() else "cpu") if s.device == "auto" else s.device
-        self.model = model.eval().to(device)
+        self.device = ("cuda" if torch.cuda.is_available() else "cpu") if s.device == "auto" else s.device
+        self.model = model.eval().to(self.device)
 
     def forward(self, inputs: list[dict[str, Any]]) -> list[dict[str, Any]]:
         import torch

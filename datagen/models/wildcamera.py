@@ -24,8 +24,9 @@ import numpy as np
 from pydantic import Field
 
 from datagen.config import Config, Section
+from datagen.engine.contract import Resources
 from datagen.geometry.camera import scale_intrinsics
-from datagen.models.base import ImageInput, IntrinsicsBackend, IntrinsicsOutput
+from datagen.models.base import ImageInput, IntrinsicsBackend, IntrinsicsOutput, gpu_resources
 
 INPUT_WH = (640, 480)
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
@@ -39,6 +40,7 @@ class WildCameraSettings(Section):
     device: str = Field("auto", description="auto (cuda when available, else cpu) | cpu | cuda | cuda:N")
     inlier_tol: float = Field(0.02, gt=0, description="ray-ratio tolerance of a pixel that fits the K (the "
                               "authors' RANSAC threshold)")
+    batch_size: int = Field(8, gt=0, description="images per model call")
 
 
 def wildcamera_input(rgb: np.ndarray) -> np.ndarray:
@@ -94,9 +96,14 @@ class WildCameraIntrinsics(IntrinsicsBackend):
     requires = ("torch", "WildCamera")
     checkpoint_keys = ("checkpoint",)
     needs_rgb = True
+    holds_model = True
 
     model: Any
     device: str
+
+    @classmethod
+    def resources_for(cls, settings=None) -> Resources:
+        return gpu_resources(settings)
 
     def setup(self, config: Config) -> None:
         super().setup(config)
