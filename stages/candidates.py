@@ -6,9 +6,11 @@ evaluation-only ``tight_pca_baseline``; each has its settings in ``[candidates.<
 
 from __future__ import annotations
 
+from typing import Any
+
 from datagen.config import Config, register_section
-from datagen.engine.contract import GroupOutput, ShardStage, register_stage
-from datagen.lifting.candidates import candidates_config_model, lift_image, make_generators
+from datagen.engine.contract import GroupOutput, Resources, ShardStage, register_stage
+from datagen.lifting.candidates import candidates_config_model, generators_resources, lift_image, make_generators
 from datagen.models.base import CandidateGenerator
 from schemas import ObjectPointsRow, RawCandidateRow
 
@@ -27,8 +29,15 @@ class CandidatesStage(ShardStage):
 
     generators: dict[str, CandidateGenerator]
 
+    @classmethod
+    def resources_for(cls, config: Config) -> Resources:
+        return generators_resources(config)
+
     def setup(self, config: Config) -> None:
         self.generators = make_generators(self.ws, config)
+
+    def backends_in_use(self) -> list[Any]:
+        return list(self.generators.values())
 
     def groups(self, inputs, config):
         """One group per image with a geometry row (the geometry stage recorded why others have none)."""

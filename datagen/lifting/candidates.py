@@ -14,7 +14,7 @@ from __future__ import annotations
 from pydantic import BaseModel, Field, field_validator
 
 from datagen.config import Config, Section
-from datagen.engine.contract import GroupOutput, RowError, error_of, rng_for
+from datagen.engine.contract import GroupOutput, Resources, RowError, error_of, rng_for
 from datagen.lifting.config import ObjectPointsConfig
 from datagen.lifting.context import ObjectTarget, fit_to_row, load_image_context, save_points_artifact
 from datagen.lifting.object_points import extract_object_points
@@ -47,6 +47,13 @@ class CandidatesSection(Section):
 def candidates_config_model() -> type[BaseModel]:
     """The ``[candidates]`` section: the base keys plus ``[candidates.<generator>]`` per registered generator."""
     return with_backend_sections(CandidatesSection, "candidates")
+
+
+def generators_resources(config: Config) -> Resources:
+    """What one candidates worker needs: the most any configured generator needs (a GPU model generator
+    makes the stage a GPU stage)."""
+    classes = [generators()[n] for n in config["candidates"].generators]  # type: ignore[attr-defined]
+    return Resources.union(c.resources_for(backend_settings(config, c)) for c in classes)
 
 
 def make_generators(ws: Workspace, config: Config) -> dict[str, CandidateGenerator]:

@@ -2,7 +2,10 @@
 
 - Depth comes from the depth backend ``geometry.depth_backend`` (``sensor``: the ingested depth map;
   ``moge2``: MoGe-2 on the pixels; ``import``: depth someone computed already). The working
-  resolution is the depth map's; K is rescaled to it. A depth backend that is not ready is an error.
+  resolution is the super-resolved image's when stage ``superres`` made one (the pixel backends read
+  that image; a depth map of another size is resized to it, nearest neighbour, and the depth
+  backend's K with it), else the depth map's; K is rescaled to it. A depth backend that is not ready
+  is an error. Each backend's batched calls take at most its ``batch_size`` images.
 - Intrinsics: the first of ``geometry.intrinsics_backends`` (default dataset, exif, depth_model,
   fallback) that answers with confidence >= ``intrinsics_min_confidence``; ``K_source`` records its
   name.
@@ -29,16 +32,17 @@ from __future__ import annotations
 
 import io
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from pydantic import Field, field_validator, model_validator
 
 from datagen.config import Section
-from datagen.engine.contract import GroupOutput, ItemError, RowError, error_of, rng_for
-from datagen.geometry.camera import scale_intrinsics
+from datagen.engine.contract import GroupOutput, ItemError, Resources, RowError, error_of, rng_for
+from datagen.geometry.camera import resize_nearest, scale_intrinsics
+from datagen.lifting.pixels import load_rgb, load_sr_rgb
 from datagen.models.base import (
+    Backend,
     BackendState,
     DepthBackend,
     DepthOutput,
@@ -46,6 +50,7 @@ from datagen.models.base import (
     GravityOutput,
     ImageInput,
     IntrinsicsBackend,
+    in_batches,
 )
 from datagen.store import Workspace
 from schemas import GeometryRow
@@ -81,7 +86,8 @@ class GeometryConfig(Section):
                                           "counts as none")
     gravity_agree_deg: float = Field(5.0, gt=0, description="floor and vanishing within this angle: their "
                                      "confidence-weighted mean, else the more confident one")
-    batch_size: int = Field(8, gt=0, description="images per batched backend call (a GPU depth model's batch)")
+    batch_size: int = Field(8, gt=0, description="images per work group (read and written together; at least each "
+                            "backend's own batch_size, [geometry.<name>] batch_size, which cuts its model calls)")
     gravity_max_angle_deg: float = Field(30.0, description="floor normals within this angle of the camera's down")
     gravity_distance_m: float = Field(0.03, description="RANSAC inlier distance to the floor plane")
     gravity_iterations: int = Field(256, description="RANSAC hypotheses for the floor plane")
@@ -189,6 +195,33 @@ class GeometryBackends:
     def needs_rgb(self) -> bool:
         return any(b.needs_rgb for b in [self.depth, *self.intrinsics, *self.gravity])
 
+    def all(self) -> list[Backend]:
+        """Every set-up backend (the floor fitter once)."""
+        out: list[Backend] = [self.depth, *self.intrinsics, *self.gravity]
+        return out if any(b is self.floor for b in out) else [*out, self.floor]
+
+
+def _listed_backends(config: Config, root: Any) -> list[tuple[type[Backend], Any]]:
+    """(class, settings) of the depth backend and of every listed intrinsics and gravity backend that is ready."""
+    from datagen.models.registry import backend_settings, get_backend
+
+    cfg: GeometryConfig = config["geometry"]  # type: ignore[assignment]
+    d = get_backend("depth", cfg.depth_backend)
+    out: list[tuple[type[Backend], Any]] = [(d, backend_settings(config, d))]
+    for kind, names in (("intrinsics", cfg.intrinsics_backends), ("gravity", cfg.gravity_backends)):
+        for name in names:
+            cls = get_backend(kind, name)
+            settings = backend_settings(config, cls)
+            if cls.status(settings, root).state is BackendState.ready:
+                out.append((cls, settings))
+    return out
+
+
+def geometry_resources(config: Config) -> Resources:
+    """What one geometry worker needs: the most any chosen backend needs (a GPU depth model makes the
+    stage a GPU stage: one worker per GPU, the model loaded once per worker)."""
+    return Resources.union(cls.resources_for(settings) for cls, settings in _listed_backends(config, None))
+
 
 def load_geometry_backends(config: Config, ws: Workspace | None) -> GeometryBackends:
     """Set up the backends ``config['geometry']`` names. The depth backend must be ready (else the
@@ -229,22 +262,6 @@ def load_geometry_backends(config: Config, ws: Workspace | None) -> GeometryBack
 
 
 # -- one batch of images --------------------------------------------------------------------------
-def load_rgb(row: dict[str, Any]) -> np.ndarray:
-    """(H, W, 3) uint8 pixels of an image row, at its recorded size (raise RowError when unreadable)."""
-    from PIL import Image
-
-    path = Path(row["file_path"])
-    try:
-        with Image.open(path) as im:
-            rgb = np.asarray(im.convert("RGB"))
-    except Exception as e:  # noqa: BLE001 - any decoder failure is this image's
-        raise RowError("unreadable_image", f"{path} ({row['image_id']}): cannot read the image: {e}") from None
-    if rgb.shape[:2] != (row["height"], row["width"]):
-        raise RowError("image_size_mismatch", f"{path} ({row['image_id']}): the file is {rgb.shape[1]}x{rgb.shape[0]} "
-                       f"px, ingest recorded {row['width']}x{row['height']}")
-    return rgb
-
-
 def _check_depth(im: ImageInput, out: DepthOutput) -> DepthOutput:
     d = np.asarray(out.depth_m)
     if d.ndim != 2 or min(d.shape) < 1:
@@ -254,8 +271,36 @@ def _check_depth(im: ImageInput, out: DepthOutput) -> DepthOutput:
                        None if out.gravity_cam is None else np.asarray(out.gravity_cam, dtype=np.float64))
 
 
+def depth_at(out: DepthOutput, size: tuple[int, int]) -> DepthOutput:
+    """``out`` at the working resolution ``size`` (w, h): depth resized by nearest neighbour (no value
+    blends into another), the backend's K scaled with it (pixel-centre convention)."""
+    h0, w0 = out.depth_m.shape
+    w, h = size
+    if (w0, h0) == (w, h):
+        return out
+    K = None if out.K_px is None else scale_intrinsics(out.K_px, w / w0, h / h0)
+    return DepthOutput(resize_nearest(out.depth_m, (w, h)), K, out.gravity_cam)
+
+
 def predict_depth(backend: DepthBackend, inputs: list[ImageInput]) -> list[DepthOutput | ItemError]:
-    """The batch's depth; when the batched call fails, each image alone, so one bad image fails alone."""
+    """The images' depth, in batches of the backend's ``batch_size``, each at the image's ``work_wh`` when
+    it has one; when a batched call fails, each of its images alone, so one bad image fails alone."""
+    out: list[DepthOutput | ItemError] = []
+    for batch in in_batches(inputs, backend.batch_size):
+        out.extend(_predict_batch(backend, batch))
+    return [o if isinstance(o, ItemError) or im.work_wh is None else depth_at(o, im.work_wh)
+            for im, o in zip(inputs, out, strict=True)]
+
+
+def _batched(call: Any, size: int, *lists: list[Any]) -> list[Any]:
+    """``call(*chunks)`` over consecutive chunks of at most ``size`` items of the parallel ``lists``."""
+    out: list[Any] = []
+    for s in range(0, len(lists[0]), max(1, size)):
+        out.extend(call(*(x[s:s + size] for x in lists)))
+    return out
+
+
+def _predict_batch(backend: DepthBackend, inputs: list[ImageInput]) -> list[DepthOutput | ItemError]:
     try:
         outs = backend.predict(inputs)
         if len(outs) != len(inputs):
@@ -320,8 +365,14 @@ def geometry_batch(ws: Workspace, images: list[dict[str, Any]], cfg: GeometryCon
     out = GroupOutput()
     inputs: list[ImageInput] = []
     for r in images:
+        sr = r.get("superres")
+        has_sr = sr is not None and sr.get("sr_artifact") is not None
         try:
-            inputs.append(ImageInput(r["image_id"], r, load_rgb(r) if b.needs_rgb else None))
+            if has_sr:
+                rgb = load_sr_rgb(ws, sr) if b.needs_rgb else None  # type: ignore[arg-type]
+                inputs.append(ImageInput(r["image_id"], r, rgb, work_wh=(sr["sr_width"], sr["sr_height"])))  # type: ignore[index]
+            else:
+                inputs.append(ImageInput(r["image_id"], r, load_rgb(r) if b.needs_rgb else None))
         except Exception as e:  # noqa: BLE001
             out.errors.append(error_of(r["image_id"], e))
     depth_outs = predict_depth(b.depth, inputs) if inputs else []
@@ -343,7 +394,7 @@ def geometry_batch(ws: Workspace, images: list[dict[str, Any]], cfg: GeometryCon
         todo = [i for i in range(n) if K0[i] is None]
         if not todo:
             break
-        for i, o in zip(todo, backend.estimate([ok[i] for i in todo]), strict=True):
+        for i, o in zip(todo, _batched(backend.estimate, backend.batch_size, [ok[i] for i in todo]), strict=True):
             if _valid_K(o.K_px) and o.confidence >= cfg.intrinsics_min_confidence:
                 K0[i], k_src[i] = np.asarray(o.K_px, dtype=np.float64), backend.name
     depths = [im.depth.depth_m for im in ok]  # type: ignore[union-attr]
@@ -370,7 +421,7 @@ def geometry_batch(ws: Workspace, images: list[dict[str, Any]], cfg: GeometryCon
             van = next(g for g in b.gravity if g.name == "vanishing")
             flo = next(g for g in b.gravity if g.name == "floor")
             v_rngs = [rng_for(seed, f"{ok[i].image_id}/vanishing") for i in todo]
-            v_outs = van.estimate(sub[0], sub[1], sub[2], v_rngs)
+            v_outs = _batched(van.estimate, van.batch_size, sub[0], sub[1], sub[2], v_rngs)
             approx = [_unit_or_none(v.gravity_cam) if v.confidence >= cfg.gravity_min_confidence else None
                       for v in v_outs]
             f_outs = flo.estimate(*sub, approx_down=approx)  # type: ignore[call-arg]
@@ -378,7 +429,7 @@ def geometry_batch(ws: Workspace, images: list[dict[str, Any]], cfg: GeometryCon
                 floor_out[i] = f
                 grav[i] = combine_gravity(f, v, cfg.gravity_min_confidence, cfg.gravity_agree_deg)
             continue
-        outs = backend.estimate(*sub)
+        outs = _batched(backend.estimate, backend.batch_size, *sub)
         for i, o in zip(todo, outs, strict=True):
             if backend.name == "floor":
                 floor_out[i] = o

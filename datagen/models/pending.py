@@ -10,26 +10,16 @@ from __future__ import annotations
 from datagen.models.base import (
     CandidateGenerator,
     Scorer,
-    SuperResBackend,
 )
 
-# The geometry models became real adapters; these names keep entry points written before that
-# (``datagen.models.pending:MoGe2Depth``) resolving to them until the installed metadata is refreshed.
+# The geometry and super-resolution models became real adapters; these names keep entry points written
+# before that (``datagen.models.pending:MoGe2Depth``) resolving to them until the installed metadata is
+# refreshed.
+from datagen.models.invsr import InvSRSuperRes  # noqa: E402,F401
 from datagen.models.moge2 import MoGe2Depth  # noqa: E402,F401
 from datagen.models.perspectivefields import PerspectiveFieldsGravity  # noqa: E402,F401
+from datagen.models.realesrgan import RealEsrganSuperRes  # noqa: E402,F401
 from datagen.models.wildcamera import WildCameraIntrinsics  # noqa: E402,F401
-
-
-class RealEsrganSuperRes(SuperResBackend):
-    name = "realesrgan"
-    description = "Real-ESRGAN x4 super-resolution; adapter not written yet"
-    implemented = False
-
-
-class InvSRSuperRes(SuperResBackend):
-    name = "invsr"
-    description = "InvSR diffusion super-resolution (paper); adapter not written yet"
-    implemented = False
 
 
 class Sam3dGenerator(CandidateGenerator):
