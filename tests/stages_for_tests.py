@@ -2,13 +2,25 @@
 
 from __future__ import annotations
 
+import os
 import time
 from pathlib import Path
 
+import numpy as np
 from pydantic import BaseModel, Field
 
 from datagen.config import register_section
-from datagen.engine.contract import Resources, RowError, ShardStage, TableOutcome, TableStage, register_stage, rng_for
+from datagen.engine.contract import (
+    GroupOutput,
+    Resources,
+    RowError,
+    ShardStage,
+    TableOutcome,
+    TableStage,
+    register_stage,
+    rng_for,
+)
+from datagen.models.base import Backend, gpu_resources, in_batches
 from schemas import Row
 
 
@@ -85,6 +97,84 @@ class ToyGpuStage(ToyStage):
 
     def process(self, ann, config):
         return [ToyGpuRow(**r.model_dump()) for r in super().process(ann, config)]
+
+
+class ToyModelConfig(BaseModel):
+    """Toy model stage for the GPU pool tests."""
+
+    batch_size: int = Field(3, gt=0, description="annotations per model call")
+    device: str = Field("auto", description="auto: a GPU model; cpu: none")
+
+
+register_section("toy_model", ToyModelConfig)
+
+
+class ToyModelRow(Row):
+    table_name = "toy_model_out"
+    primary_key = ("annotation_id",)
+
+    annotation_id: str
+    image_id: str
+    shard: int
+    value: float
+    batch_len: int  # how many annotations the model call that made this row took
+
+
+class ToyModel(Backend):
+    """A 'model' whose load (setup) is logged to ``<ws>/model_loads.txt``: one line per load, with the
+    process and the GPU it was given (what CUDA_VISIBLE_DEVICES / DATAGEN_GPU say there)."""
+
+    kind = "test"
+    name = "toy_model"
+    holds_model = True
+
+    @classmethod
+    def resources_for(cls, settings=None) -> Resources:
+        return gpu_resources(settings)
+
+    def setup(self, config) -> None:
+        gpu = os.environ.get("CUDA_VISIBLE_DEVICES", "")
+        self.device = f"cuda:{gpu}" if gpu else "cpu"
+        with open(self.ws.root / "model_loads.txt", "a") as fh:  # type: ignore[union-attr]
+            fh.write(f"{os.getpid()} {gpu} {os.environ.get('DATAGEN_GPU', '')}\n")
+        self.weights = np.array([0.5, -1.0, 2.0])
+
+    def predict(self, anns: list[dict]) -> list[tuple[float, int]]:
+        return [(float(self.weights @ np.array(a["bbox_xyxy"][:3], dtype=float)), len(anns)) for a in anns]
+
+
+@register_stage
+class ToyModelStage(ShardStage):
+    """A model stage: its backend declares a GPU unless ``device = cpu``; each work group is one batch."""
+
+    name = "toy_model"
+    inputs = ("annotations",)
+    outputs = (ToyModelRow,)
+    config_section = "toy_model"
+
+    @classmethod
+    def resources_for(cls, config) -> Resources:
+        return ToyModel.resources_for(config["toy_model"])
+
+    def setup(self, config) -> None:
+        self.model = ToyModel(config["toy_model"], self.ws)
+        self.model.setup(config)
+
+    def backends_in_use(self):
+        return [self.model]
+
+    def groups(self, inputs, config):
+        rows = inputs["annotations"].to_pylist()
+        if rows:  # one line per run of a shard: the tests check each ran exactly once
+            with open(self.ws.root / "shard_runs.txt", "a") as fh:
+                fh.write(f"{rows[0]['shard']}\n")
+        for batch in in_batches(rows, self.model.batch_size):
+            yield batch[0]["annotation_id"], batch
+
+    def process_group(self, group, config) -> GroupOutput:
+        return GroupOutput(rows=[ToyModelRow(annotation_id=a["annotation_id"], image_id=a["image_id"], shard=a["shard"],
+                                             value=v, batch_len=n)
+                                 for a, (v, n) in zip(group, self.model.predict(group), strict=True)])
 
 
 @register_stage

@@ -1,4 +1,9 @@
-"""The ``local`` executor: a process pool (``--workers``), or this process for one worker."""
+"""The ``local`` executor: a process pool (``--workers``), or this process for one worker.
+
+A stage whose backends need a GPU (``resources_for(config).gpus > 0``) runs on one worker per
+visible GPU (:func:`datagen.engine.devices.visible_gpus`), each given its GPU by worker index before
+anything is imported, its model loaded once; with one GPU or none, on one worker: this process.
+"""
 
 from __future__ import annotations
 
@@ -9,6 +14,7 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 
 from datagen.engine.contract import Stage
+from datagen.engine.devices import assign_worker_gpu, visible_gpus
 from datagen.engine.executors.base import Tracker, progress_bar
 from datagen.engine.records import ShardOutcome, execute_shard, record_run
 from datagen.store import Workspace
@@ -20,23 +26,49 @@ def _worker_init() -> None:
         os.environ.setdefault(var, "1")
 
 
+def _gpu_worker_init(gpus) -> None:
+    # Each worker takes the next GPU id (worker index order) before any model library is imported.
+    assign_worker_gpu(gpus.get())
+    _worker_init()
+
+
 class LocalExecutor:
-    def __init__(self, ws: Workspace, workers: int):
+    def __init__(self, ws: Workspace, workers: int, gpus: list[str] | None = None):
         self.ws = ws
-        self.workers = workers or os.cpu_count() or 1
+        self.gpus = gpus  # a pool of GPU workers, one per id
+        self.workers = len(gpus) if gpus else (workers or os.cpu_count() or 1)
         self._pool: ProcessPoolExecutor | None = None
+        self._gpu_executor: LocalExecutor | None = None
 
     def _get_pool(self) -> ProcessPoolExecutor:
         if self._pool is None:
             # spawn, not fork: the parent may hold DuckDB/BLAS threads that fork would copy mid-state.
-            self._pool = ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn"),
-                                             initializer=_worker_init)
+            ctx = mp.get_context("spawn")
+            init, args = _worker_init, ()
+            if self.gpus:
+                queue = ctx.Queue()
+                for g in self.gpus:
+                    queue.put(g)
+                init, args = _gpu_worker_init, (queue,)
+            self._pool = ProcessPoolExecutor(self.workers, mp_context=ctx, initializer=init, initargs=args)
         return self._pool
 
     def map_shards(self, stage: type[Stage], jobs: list[tuple[int, str]], overrides: list[str],
                    progress: bool = False) -> Iterator[ShardOutcome]:
         root = str(self.ws.root)
-        if self.workers == 1:
+        one_worker = self.workers == 1
+        if self.gpus is None and stage.resources_for(self.ws.config(overrides)).gpus > 0:
+            gpus = visible_gpus()
+            if len(gpus) > 1:
+                if self._gpu_executor is not None and self._gpu_executor.gpus != gpus:
+                    self._gpu_executor.close()
+                    self._gpu_executor = None
+                if self._gpu_executor is None:
+                    self._gpu_executor = LocalExecutor(self.ws, len(gpus), gpus)
+                yield from self._gpu_executor.map_shards(stage, jobs, overrides, progress)
+                return
+            one_worker = True  # one GPU, or the CPU: one worker holding the model
+        if one_worker:
             with progress_bar(progress) as prog:
                 tr = Tracker(prog, stage.name, len(jobs))
                 for shard, key in jobs:
@@ -70,6 +102,9 @@ class LocalExecutor:
                     pending = {pool.submit(execute_shard, root, stage.name, s, overrides, k): (s, k) for s, k in lost}
 
     def close(self) -> None:
+        if self._gpu_executor is not None:
+            self._gpu_executor.close()
+            self._gpu_executor = None
         if self._pool is not None:
             self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
