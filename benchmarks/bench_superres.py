@@ -180,26 +180,35 @@ def main() -> None:
             downscale_scene_set(full, low, args.factor)
         ws_full, t_full = build(tmp / "ws_full", full, [])
         ref, gt = refined_ransac(ws_full), gt_boxes(ws_full)
-        print(f"\nlifting: {args.scenes} eval scenes (seed {args.seed}) at 640x480 vs downscaled 1/{args.factor} "
-              f"and brought back; refined ransac_pca (final_candidates), 3D IoU medians")
-        ids = sorted(set(ref) & set(gt))
-        print(f"{'run':<22} {'boxes':>6} {'IoU vs full':>12} {'IoU vs GT':>10} {'stages s':>9}")
-        print(f"{'full resolution':<22} {len(ref):>6} {'1.000':>12} {np.median(ious(ref, gt, ids)):>10.3f} "
-              f"{t_full:>9.1f}")
+        runs: list[tuple[str, dict, float]] = [("full resolution", ref, t_full)]
+        skipped: list[str] = []
         for name in names:
+            label = f"1/{args.factor} + {name}"
             ok, why = ready(name, settings)
             if not ok:
-                print(f"{'1/' + str(args.factor) + ' + ' + name:<22} not ready ({why})")
+                skipped.append(f"{label:<22} not ready ({why})")
                 continue
             sets = [f"superres.backend={name}", f"superres.factor={args.factor}", "superres.max_long_edge=0"]
             sets += [f"superres.{name}.{k}={json.dumps(v)}" for k, v in settings.get(name, {}).items()]
             ws, t = build(tmp / f"ws_{name}", low, sets)
-            got = refined_ransac(ws)
-            common = sorted(set(got) & set(ref) & set(gt))
-            vs_full = float(np.median(ious(got, ref, common))) if common else float("nan")
-            vs_gt = float(np.median(ious(got, gt, common))) if common else float("nan")
-            print(f"{'1/' + str(args.factor) + ' + ' + name:<22} {len(got):>6} {vs_full:>12.3f} {vs_gt:>10.3f} "
-                  f"{t:>9.1f}")
+            runs.append((label, refined_ransac(ws), t))
+        # "all": the annotations every run has a box for, so the medians compare the same objects.
+        shared = sorted(set(gt).intersection(*(set(r) for _, r, _ in runs)))
+        print(f"\nlifting: {args.scenes} eval scenes (seed {args.seed}) at 640x480 vs downscaled 1/{args.factor} "
+              f"and brought back; refined ransac_pca (final_candidates), median 3D IoU; 'own': the annotations "
+              f"this run and the full run have, 'all': the {len(shared)} every run has")
+        print(f"{'run':<22} {'boxes':>6} {'vs full own':>12} {'vs full all':>12} {'vs GT own':>10} "
+              f"{'vs GT all':>10} {'stages s':>9}")
+        for label, got, t in runs:
+            own = sorted(set(got) & set(ref) & set(gt))
+
+            def med(a, b, ids):
+                return float(np.median(ious(a, b, ids))) if ids else float("nan")
+
+            print(f"{label:<22} {len(got):>6} {med(got, ref, own):>12.3f} {med(got, ref, shared):>12.3f} "
+                  f"{med(got, gt, own):>10.3f} {med(got, gt, shared):>10.3f} {t:>9.1f}")
+        for line in skipped:
+            print(line)
     finally:
         if args.keep is None:
             shutil.rmtree(tmp, ignore_errors=True)
