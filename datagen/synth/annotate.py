@@ -68,6 +68,8 @@ def annotate(
     counts = per_id[1:]
     starts = np.concatenate([[0], np.cumsum(per_id)])
     for i, obj in enumerate(scene.objects):
+        if not obj.annotated:
+            continue
         n_vis = int(counts[i])
         if n_vis < min_visible_px:
             dropped += 1
@@ -86,7 +88,7 @@ def annotate(
         out.append(
             ObjectTruth(
                 object_index=i,
-                category=obj.spec.name,
+                category=obj.spec.category,
                 mask=mask,
                 bbox2D_tight=[float(x) for x in mask_xyxy(mask)],
                 bbox2D_proj=[float(x) for x in proj],

@@ -34,11 +34,38 @@ def _largest_neighbour_step(z: np.ndarray, valid: np.ndarray) -> tuple[np.ndarra
     return best_nb, best_step
 
 
-def dense_depth_noise(depth_m: np.ndarray, cos_incidence: np.ndarray, rng: Rng, p: DepthNoise) -> np.ndarray:
+def projector_shadow(depth_m: np.ndarray, fx: float, baseline_m: float, max_shift_px: int = 96) -> np.ndarray:
+    """(H, W) bool: pixels the projector of a structured-light sensor cannot light.
+
+    depth_m (H, W) clean depth z m (0 = nothing); fx px; the projector sits ``baseline_m`` left of
+    the camera (camera frame -x). A pixel at depth z is shadowed when the pixel k columns to its
+    left is nearer than z f b / (f b + k z): the projector's ray to it passes behind that surface
+    (the ray's point seen k columns left has that depth). k runs to ``max_shift_px``.
+    """
+    z = np.asarray(depth_m, dtype=np.float64)
+    H, W = z.shape
+    fb = float(fx) * float(baseline_m)
+    shadow = np.zeros((H, W), dtype=bool)
+    if fb <= 0:
+        return shadow
+    valid = z > 0
+    zz = np.where(valid, z, np.inf)
+    for k in range(1, min(max_shift_px, W - 1) + 1):
+        ray = z[:, k:] * fb / (fb + k * z[:, k:])
+        shadow[:, k:] |= valid[:, k:] & (zz[:, :-k] < ray - 1e-6)
+    return shadow
+
+
+def dense_depth_noise(depth_m: np.ndarray, cos_incidence: np.ndarray, rng: Rng, p: DepthNoise,
+                      albedo: np.ndarray | None = None, specular: np.ndarray | None = None,
+                      fx: float | None = None) -> np.ndarray:
     """Kinect-like measurement of a clean depth map.
 
     depth_m (H, W) m (0 = nothing there); cos_incidence (H, W) |cos| of the angle between surface
-    normal and viewing ray. Returns (H, W) float32 m, 0 = no measurement.
+    normal and viewing ray; albedo (H, W) mean albedo in [0, 1], specular (H, W) bool and fx (px)
+    for the structured-light effects of ``p`` (ignored when those are off). Returns (H, W) float32
+    m, 0 = no measurement. The draws of the effects that are off are not made, so a preset without
+    them gives the same bytes as before they existed.
     """
     z = depth_m.astype(np.float64)
     valid = z > 0
@@ -46,7 +73,10 @@ def dense_depth_noise(depth_m: np.ndarray, cos_incidence: np.ndarray, rng: Rng, 
     # Flying pixels: at a depth edge the sensor averages the two surfaces.
     nb, step = _largest_neighbour_step(z, valid)
     edge = valid & (step > p.edge_threshold_m)
-    fly = edge & (rng.random((H, W)) < p.flying_prob)
+    edge_hole = np.zeros((H, W), dtype=bool)
+    if p.edge_hole_prob > 0:
+        edge_hole = edge & (rng.random((H, W)) < p.edge_hole_prob)
+    fly = edge & ~edge_hole & (rng.random((H, W)) < p.flying_prob)
     alpha = rng.random((H, W))
     z = np.where(fly, alpha * z + (1.0 - alpha) * nb, z)
     sigma = p.sigma0_m + p.sigma_quad_m_per_m2 * (z - p.sigma_z0_m) ** 2
@@ -60,6 +90,19 @@ def dense_depth_noise(depth_m: np.ndarray, cos_incidence: np.ndarray, rng: Rng, 
     rows, cols = np.ogrid[:H, :W]
     for (cx, cy), r in zip(centres, radii, strict=True):
         drop |= (cols - cx) ** 2 + (rows - cy) ** 2 <= r * r
+    drop |= edge_hole
+    extra = np.zeros((H, W))
+    if p.dark_dropout > 0 and p.dark_albedo > 0 and albedo is not None:
+        extra += p.dark_dropout * np.clip(1.0 - np.asarray(albedo, dtype=np.float64) / p.dark_albedo, 0.0, 1.0)
+    if p.specular_dropout > 0 and specular is not None:
+        extra = np.where(np.asarray(specular, dtype=bool), np.maximum(extra, p.specular_dropout), extra)
+    if p.far_dropout > 0 and p.far_dropout_start_m is not None:
+        span = max(p.max_range_m - p.far_dropout_start_m, 1e-6)
+        extra += p.far_dropout * np.clip((z - p.far_dropout_start_m) / span, 0.0, 1.0)
+    if p.dark_dropout > 0 or p.specular_dropout > 0 or p.far_dropout > 0:
+        drop |= rng.random((H, W)) < extra
+    if p.shadow_baseline_m > 0 and fx is not None:
+        drop |= projector_shadow(depth_m, fx, p.shadow_baseline_m)
     ok = valid & ~drop & (z >= p.min_range_m) & (z <= p.max_range_m)
     return np.where(ok, z, 0.0).astype(np.float32)
 

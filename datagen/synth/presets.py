@@ -24,6 +24,16 @@ class DepthNoise:
     differs by more than ``edge_threshold_m``) a pixel becomes a flying pixel (a random mix of
     the two depths) with probability ``flying_prob``. Depths outside
     [``min_range_m``, ``max_range_m``] are not measured.
+
+    Structured-light effects (all off at their defaults; the ``indoor`` preset turns them on):
+    ``shadow_baseline_m`` > 0: the projector sits that far left of the camera (Kinect v1: 7.5 cm),
+    so the background just left of a nearer surface, where the projector's pattern is blocked, has
+    no depth (a pixel at depth z is shadowed when the pixel k columns to its left is nearer than
+    z f b / (f b + k z), f the focal length in px); ``edge_hole_prob``: a pixel on a depth step
+    drops out with this probability (before the flying-pixel draw); dark surfaces drop out with
+    probability ``dark_dropout`` x (1 - albedo / ``dark_albedo``) below mean albedo ``dark_albedo``;
+    specular ones (mirrors, screens) with ``specular_dropout``; beyond ``far_dropout_start_m`` the
+    dropout grows linearly to ``far_dropout`` at ``max_range_m``.
     """
 
     sigma0_m: float = 0.0012
@@ -38,6 +48,13 @@ class DepthNoise:
     edge_threshold_m: float = 0.08
     min_range_m: float = 0.4
     max_range_m: float = 8.0
+    shadow_baseline_m: float = 0.0
+    edge_hole_prob: float = 0.0
+    dark_albedo: float = 0.0
+    dark_dropout: float = 0.0
+    specular_dropout: float = 0.0
+    far_dropout_start_m: float | None = None
+    far_dropout: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -155,11 +172,13 @@ class SynthPreset:
     ``occluded_below_visibility`` and truncated when truncation > ``truncated_above``;
     ``target_share_*`` (None = no target) steer the placement modes so that the measured shares
     approach them.
-    ``scene``: "indoor" (a room, the fields above) or "street" (``street`` holds the layout; the
-    placement modes, share targets and stacking do not apply). ``width`` / ``height``: the
-    resolution used when the caller gives none. ``sparse_depth`` True: the preset always writes
-    sparse depth. Sparse depth comes from ``spinning_lidar`` when set, else from the row pattern
-    ``lidar`` (kept for the indoor presets' sparse figures).
+    ``scene``: "indoor" (a room with the 12 categories of :mod:`datagen.synth.shapes`, the fields
+    above), "room" (a furnished room of :mod:`datagen.synth.rooms`: furniture built from parts,
+    clutter; ``n_floor`` / ``n_stacked`` do not apply, the room type draws the pieces) or "street"
+    (``street`` holds the layout; the placement modes, share targets and stacking do not apply).
+    ``width`` / ``height``: the resolution used when the caller gives none. ``sparse_depth`` True:
+    the preset always writes sparse depth. Sparse depth comes from ``spinning_lidar`` when set,
+    else from the row pattern ``lidar`` (kept for the indoor presets' sparse figures).
     """
 
     name: str = "default"
@@ -228,7 +247,28 @@ LIDAR_PRESET = SynthPreset(
     street=StreetLayout(),
 )
 
-PRESETS: dict[str, SynthPreset] = {p.name: p for p in (DEFAULT_PRESET, EVAL_PRESET, LIDAR_PRESET)}
+# Real-shaped indoor rooms seen by a handheld Kinect-like RGB-D camera (the package docstring lists
+# the values and the measured scene statistics).
+INDOOR_PRESET = SynthPreset(
+    name="indoor",
+    scene="room",
+    p_edge=0.2,
+    p_behind=0.3,
+    p_wall=0.5,
+    camera_height_m=(1.0, 1.7),
+    pitch_deg=(-15.0, 15.0),
+    roll_deg=15.0,
+    yaw_deg=25.0,
+    focal_ratio=(0.78, 0.92),
+    depth_noise=DepthNoise(
+        min_range_m=0.5, max_range_m=8.0, flying_prob=0.2, edge_hole_prob=0.4, shadow_baseline_m=0.075,
+        dark_albedo=0.12, dark_dropout=0.7, specular_dropout=0.9, far_dropout_start_m=6.0, far_dropout=0.4,
+    ),
+    target_share_occluded=0.35,
+    target_share_truncated=0.25,
+)
+
+PRESETS: dict[str, SynthPreset] = {p.name: p for p in (DEFAULT_PRESET, EVAL_PRESET, LIDAR_PRESET, INDOOR_PRESET)}
 
 
 def get_preset(preset: str | SynthPreset | None, sparse_depth: bool = False) -> SynthPreset:

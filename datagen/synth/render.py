@@ -34,7 +34,9 @@ class RenderOutput:
     unoccluded_px (n_objects,) int64 pixels each object covers with every other object removed.
     lidar: the hits of the extra rays ``render`` was given (None without): ``range_m`` (n,) distance
     along the unit ray (inf = no hit), ``obj_index`` (n,) as above, ``albedo`` (n,) the surface's
-    mean RGB albedo, ``glass`` (n,) bool, ``cos_incidence`` (n,).
+    mean RGB albedo, ``glass`` (n,) bool, ``cos_incidence`` (n,). albedo_px (H, W) float32 the seen
+    surface's mean RGB albedo (0 where no surface) and specular (H, W) bool (mirrors, screens), for
+    the sensor models.
     """
 
     depth_m: np.ndarray
@@ -43,6 +45,8 @@ class RenderOutput:
     rgb: np.ndarray
     unoccluded_px: np.ndarray
     lidar: dict[str, np.ndarray] | None = None
+    albedo_px: np.ndarray | None = None
+    specular: np.ndarray | None = None
 
 
 def _value_noise(p: np.ndarray, freqs: np.ndarray, phases: np.ndarray) -> np.ndarray:
@@ -82,6 +86,7 @@ def render(scene: Scene, rng: Rng, rgb_noise_std: float = 2.0, lidar_rays: np.nd
             owner.append(-1)
             kinds.append({"floor": KIND_FLOOR, "ceiling": KIND_WALL}.get(name, KIND_WALL))
     glass = [np.zeros(len(a), dtype=bool) for a in albedos]
+    specular = [np.zeros(len(a), dtype=bool) for a in albedos]
     for i, obj in enumerate(scene.objects):
         v = obj.vertices_world().astype(np.float32)
         gid = rc.add_triangles(o3d.core.Tensor(v), o3d.core.Tensor(obj.mesh.triangles.astype(np.uint32)))
@@ -89,6 +94,8 @@ def render(scene: Scene, rng: Rng, rgb_noise_std: float = 2.0, lidar_rays: np.nd
         albedos.append(obj.mesh.tri_albedo)
         glass.append(np.zeros(len(obj.mesh.triangles), dtype=bool) if obj.mesh.tri_glass is None
                      else obj.mesh.tri_glass)
+        specular.append(np.zeros(len(obj.mesh.triangles), dtype=bool) if obj.mesh.tri_specular is None
+                        else obj.mesh.tri_specular)
         owner.append(i)
         kinds.append(KIND_OBJECT)
     tri_offset = np.concatenate([[0], np.cumsum([len(a) for a in albedos])])
@@ -176,6 +183,8 @@ def render(scene: Scene, rng: Rng, rgb_noise_std: float = 2.0, lidar_rays: np.nd
 
     tri = np.where(valid, tri_offset[np.minimum(gid, n_geom - 1)] + prim, 0)
     albedo = np.where(valid[..., None], all_albedo[tri], MISS_COLOUR)
+    albedo_px = np.where(valid, albedo.mean(axis=-1), 0.0).astype(np.float32)
+    specular_px = valid & np.concatenate(specular)[tri]
     # Procedural textures: floor planks or tiles, soft wall variation, grain on objects.
     texture = np.ones((H, W), dtype=np.float32)
     kind_px = np.array(kinds + [KIND_MISS], dtype=np.int8)[gid]
@@ -214,4 +223,4 @@ def render(scene: Scene, rng: Rng, rgb_noise_std: float = 2.0, lidar_rays: np.nd
     colour = albedo * (texture * shade)[..., None]
     colour = colour * 255.0 + rng.standard_normal(colour.shape, dtype=np.float32) * rgb_noise_std
     rgb = np.clip(np.round(colour), 0, 255).astype(np.uint8)
-    return RenderOutput(depth, obj_index.astype(np.int32), cos_inc, rgb, unoccluded, lidar)
+    return RenderOutput(depth, obj_index.astype(np.int32), cos_inc, rgb, unoccluded, lidar, albedo_px, specular_px)

@@ -162,7 +162,8 @@ class Room:
 class PlacedObject:
     """An object in the world: footprint centre ``base_w`` (3,) m at its base height, ``yaw_rad``
     about world Z (object u axis = (cos, sin, 0)). ``support`` is the index of the object it
-    stands on (None = floor); ``mode`` the placement mode that put it there."""
+    stands on (None = floor); ``mode`` the placement mode that put it there; ``annotated`` False
+    for clutter (rendered, never annotated)."""
 
     spec: CategorySpec
     mesh: ObjectMesh
@@ -171,6 +172,7 @@ class PlacedObject:
     mode: str
     support: int | None = None
     support_surface: int | None = None
+    annotated: bool = True
 
     def axes_world(self) -> np.ndarray:
         """(3, 3) object axes u, v, z in world (columns)."""

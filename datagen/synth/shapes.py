@@ -19,7 +19,8 @@ import numpy as np
 
 Rng = np.random.Generator
 # One part: vertices (n, 3) object frame m, triangles (m, 3) indices into them, albedo RGB in [0, 1],
-# optionally a fourth entry True for glass.
+# optionally a fourth entry True for glass and a fifth True for a specular surface (a mirror, a
+# screen: a structured-light sensor sees no depth there).
 Part = tuple[np.ndarray, ...]
 
 
@@ -42,7 +43,8 @@ class ObjectMesh:
 
     vertices (N, 3) float64 m; triangles (M, 3) int32; tri_albedo (M, 3) float32 RGB in [0, 1];
     size_uvz (3,) = extent of the mesh along (u, v, z) in m; supports in the same frame;
-    tri_glass (M,) bool, triangles of glass (a LiDAR beam mostly passes through), None = none.
+    tri_glass (M,) bool, triangles of glass (a LiDAR beam mostly passes through), None = none;
+    tri_specular (M,) bool, specular triangles (mirrors, screens), None = none.
     """
 
     category: str
@@ -52,6 +54,7 @@ class ObjectMesh:
     size_uvz: np.ndarray
     supports: list[Support] = field(default_factory=list)
     tri_glass: np.ndarray | None = None
+    tri_specular: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -63,7 +66,8 @@ class CategorySpec:
     ``stackable``: where the layout may put it; ``on`` restricts the supporting categories;
     ``wall``: the layout may put its back (-v) against a wall. ``stacked_scale`` shrinks the
     footprint of an instance placed on another object (a box on a table is smaller than one on
-    the floor).
+    the floor). ``label``: the category the annotations carry when several specs draw variants of
+    one (a floor lamp and a table lamp are both "lamp"; None = ``name``).
     """
 
     name: str
@@ -78,6 +82,12 @@ class CategorySpec:
     on: tuple[str, ...] = ()
     wall: bool = False
     stacked_scale: float = 1.0
+    label: str | None = None
+
+    @property
+    def category(self) -> str:
+        """The annotated category name."""
+        return self.label or self.name
 
     def nominal_uvz(self) -> np.ndarray:
         """Midpoints of the size ranges, (3,) m along (u, v, z)."""
@@ -405,7 +415,7 @@ def draw_size(spec: CategorySpec, rng: Rng, wide_factor: tuple[float, float] | N
 def build_object(spec: CategorySpec, size_uvz: np.ndarray, rng: Rng) -> ObjectMesh:
     """Mesh of one instance, re-centred so its bounding box is centred on u = v = 0 with base z = 0."""
     parts, supports = spec.builder(float(size_uvz[0]), float(size_uvz[1]), float(size_uvz[2]), rng)
-    verts, tris, albedo, glass = [], [], [], []
+    verts, tris, albedo, glass, specular = [], [], [], [], []
     offset = 0
     for part in parts:
         v, t, col = part[:3]
@@ -413,6 +423,7 @@ def build_object(spec: CategorySpec, size_uvz: np.ndarray, rng: Rng) -> ObjectMe
         tris.append(t + offset)
         albedo.append(np.broadcast_to(np.clip(col, 0.0, 1.0), (len(t), 3)))
         glass.append(np.full(len(t), len(part) > 3 and bool(part[3])))
+        specular.append(np.full(len(t), len(part) > 4 and bool(part[4])))
         offset += len(v)
     V = np.concatenate(verts)
     lo, hi = V.min(0), V.max(0)
@@ -431,4 +442,5 @@ def build_object(spec: CategorySpec, size_uvz: np.ndarray, rng: Rng) -> ObjectMe
         size_uvz=hi - lo,
         supports=moved,
         tri_glass=np.concatenate(glass) if any(g.any() for g in glass) else None,
+        tri_specular=np.concatenate(specular) if any(g.any() for g in specular) else None,
     )

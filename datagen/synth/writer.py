@@ -27,11 +27,13 @@ from PIL import Image
 from pycocotools import mask as mask_utils
 
 from datagen.synth.annotate import ObjectTruth, annotate
+from datagen.synth.furniture import INDOOR_CATEGORIES
 from datagen.synth.noise import dense_depth_noise, lidar_sparse_depth, spinning_lidar_depth, spinning_lidar_rays
 from datagen.synth.presets import SynthPreset, get_preset
 from datagen.synth.render import RenderOutput, render
+from datagen.synth.rooms import sample_room_scene
 from datagen.synth.scene import Scene, sample_scene
-from datagen.synth.shapes import CATEGORIES
+from datagen.synth.shapes import CATEGORIES, CategorySpec
 from datagen.synth.street import STREET_CATEGORIES, sample_street_scene
 
 FLOAT_DECIMALS = 6
@@ -129,7 +131,8 @@ def render_with_sensor(
     elif sparse_depth:
         depth = lidar_sparse_depth(rendered.depth_m, noise_rng, p.lidar)
     elif depth_noise:
-        depth = dense_depth_noise(rendered.depth_m, rendered.cos_incidence, noise_rng, p.depth_noise)
+        depth = dense_depth_noise(rendered.depth_m, rendered.cos_incidence, noise_rng, p.depth_noise,
+                                  albedo=rendered.albedo_px, specular=rendered.specular, fx=float(cam.K[0, 0]))
     else:
         depth = rendered.depth_m
     return rendered, depth
@@ -158,11 +161,17 @@ def write_dataset(
     out_dir = Path(out_dir)
     (out_dir / "images").mkdir(parents=True, exist_ok=True)
     (out_dir / "depth").mkdir(parents=True, exist_ok=True)
-    categories_used = STREET_CATEGORIES if p.scene == "street" else CATEGORIES
-    cat_id = {c.name: k + 1 for k, c in enumerate(categories_used)}
+    specs_used: tuple[CategorySpec, ...] = {"street": STREET_CATEGORIES, "room": INDOOR_CATEGORIES}.get(
+        p.scene, CATEGORIES)
+    # One category per annotated name: several specs may draw variants of one (floor / table lamp).
+    categories_used: list[CategorySpec] = []
+    for c in specs_used:
+        if all(u.category != c.category for u in categories_used):
+            categories_used.append(c)
+    cat_id = {c.category: k + 1 for k, c in enumerate(categories_used)}
     coco_images, coco_anns, o3_images, o3_anns = [], [], [], []
-    n_occ = n_trunc = n_ann = n_dropped = n_placed = n_tried = 0
-    per_cat = {c.name: 0 for c in categories_used}
+    n_occ = n_trunc = n_ann = n_dropped = n_placed = n_tried = n_clutter = 0
+    per_cat = {c.category: 0 for c in categories_used}
     per_scene: list[int] = []
     valid_share: list[float] = []
     distances: list[float] = []
@@ -173,6 +182,8 @@ def write_dataset(
         scene_ss, render_ss, noise_ss = np.random.SeedSequence(seed, spawn_key=(i,)).spawn(3)
         if p.scene == "street":
             scene = sample_street_scene(np.random.default_rng(scene_ss), p, width, height)
+        elif p.scene == "room":
+            scene = sample_room_scene(np.random.default_rng(scene_ss), p, width, height, p_edge, p_behind)
         else:
             scene = sample_scene(np.random.default_rng(scene_ss), p, width, height, p_edge, p_behind)
         rendered, depth = render_with_sensor(scene, p, sparse_depth, depth_noise, np.random.default_rng(render_ss),
@@ -202,7 +213,8 @@ def write_dataset(
             n_trunc += t.truncation > p.truncated_above
         per_scene.append(len(truths))
         n_dropped += dropped
-        n_placed += len(scene.objects)
+        n_placed += sum(o.annotated for o in scene.objects)
+        n_clutter += sum(not o.annotated for o in scene.objects)
         n_tried += scene.attempted
         # Steering: the running shares pull the placement modes towards the targets, so long runs
         # converge on them whatever the resolution or camera draws do to individual scenes.
@@ -214,7 +226,7 @@ def write_dataset(
                 p_behind = float(np.clip(p.p_behind + STEER_GAIN * (p.target_share_occluded - n_occ / n_ann),
                                          0.02, 0.9))
     categories = [
-        {"id": cat_id[c.name], "name": c.name, "supercategory": c.supercategory} for c in categories_used
+        {"id": cat_id[c.category], "name": c.category, "supercategory": c.supercategory} for c in categories_used
     ]
     _dump(out_dir / "coco.json", {
         "info": {"description": f"datagen synthetic scenes, preset {p.name}, seed {seed}"},
@@ -255,9 +267,10 @@ def write_dataset(
             "objects_tried": n_tried,
             "objects_placed": n_placed,
             "objects_dropped_not_visible": n_dropped,
+            "clutter_placed": n_clutter,
             "per_category": per_cat,
         },
-        "categories": [c.name for c in categories_used],
+        "categories": [c.category for c in categories_used],
         "preset_settings": p.to_dict(),
     }
     _dump(out_dir / "omni3d.json", {
