@@ -40,10 +40,10 @@ Rng = np.random.Generator
 # Room type -> (probability, [(piece, probability, (min, max) count)]). Stacked pieces (table lamp,
 # monitor) find a host among the placed ones or are skipped.
 ROOM_TYPES: dict[str, tuple[float, list[tuple[str, float, tuple[int, int]]]]] = {
-    "bedroom": (0.4, [("bed", 1.0, (1, 1)), ("night stand", 0.9, (1, 2)), ("dresser", 0.7, (1, 1)),
+    "bedroom": (0.45, [("bed", 1.0, (1, 1)), ("night stand", 0.9, (1, 2)), ("dresser", 0.7, (1, 1)),
                       ("table lamp", 0.8, (1, 2)), ("chair", 0.5, (1, 2)), ("ottoman", 0.4, (1, 1)),
                       ("floor lamp", 0.4, (1, 1)), ("bookcase", 0.3, (1, 1)), ("desk", 0.2, (1, 1))]),
-    "living room": (0.3, [("sofa", 1.0, (1, 2)), ("coffee table", 0.8, (1, 1)), ("chair", 0.6, (1, 2)),
+    "living room": (0.25, [("sofa", 1.0, (1, 2)), ("coffee table", 0.8, (1, 1)), ("chair", 0.6, (1, 2)),
                           ("floor lamp", 0.6, (1, 1)), ("ottoman", 0.4, (1, 1)), ("bookcase", 0.5, (1, 1)),
                           ("dresser", 0.2, (1, 1)), ("table lamp", 0.3, (1, 1))]),
     "study": (0.2, [("desk", 1.0, (1, 1)), ("monitor", 0.9, (1, 2)), ("chair", 0.9, (1, 2)),
