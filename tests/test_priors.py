@@ -11,6 +11,7 @@ import pytest
 
 from datagen.config import SECTIONS, render_toml
 from datagen.priors import (
+    BUILTIN_PRIORS_PATH,
     CACHE_FILE,
     PriorsFileError,
     builtin_prior_rows,
@@ -269,6 +270,58 @@ def test_builtin_priors_cover_the_synthetic_demo():
             # The demo's objects are realistic, so their extremes pass the absolute filter.
             assert getattr(p, f"{axis}_min") / t <= a and b <= getattr(p, f"{axis}_max") * t, (spec.name, axis)
     assert rows["couch"].longest_max == rows["sofa"].longest_max  # synonyms share the entry
+
+
+# Omni3D's 50 evaluated categories (facebookresearch/omni3d, cubercnn/data/builtin.py) and the COCO 80.
+OMNI3D_EVAL = ("chair|table|cabinet|car|lamp|books|sofa|pedestrian|picture|window|pillow|truck|door|blinds|"
+               "sink|shelves|television|shoes|cup|bottle|bookcase|laptop|desk|cereal box|floor mat|"
+               "traffic cone|mirror|barrier|counter|camera|bicycle|toilet|bus|bed|refrigerator|trailer|box|"
+               "oven|clothes|van|towel|motorcycle|night stand|stove|machine|stationery|bathtub|cyclist|"
+               "curtain|bin")
+COCO80 = ("person|bicycle|car|motorcycle|airplane|bus|train|truck|boat|traffic light|fire hydrant|stop sign|"
+          "parking meter|bench|bird|cat|dog|horse|sheep|cow|elephant|bear|zebra|giraffe|backpack|umbrella|handbag|"
+          "tie|suitcase|frisbee|skis|snowboard|sports ball|kite|baseball bat|baseball glove|skateboard|surfboard|"
+          "tennis racket|bottle|wine glass|cup|fork|knife|spoon|bowl|banana|apple|sandwich|orange|broccoli|carrot|"
+          "hot dog|pizza|donut|cake|chair|couch|potted plant|bed|dining table|toilet|tv|laptop|mouse|remote|keyboard|"
+          "cell phone|microwave|oven|toaster|sink|refrigerator|book|clock|vase|scissors|teddy bear|hair drier|"
+          "toothbrush")
+
+
+def _names(spec: str) -> list[str]:
+    return spec.split("|")
+
+
+def test_builtin_priors_cover_omni3d_and_coco_with_their_basis():
+    rows = {r.category_id: r for r in builtin_prior_rows()}
+    omni, coco = _names(OMNI3D_EVAL), _names(COCO80)
+    assert len(set(omni)) == 50 and len(set(coco)) == 80
+    missing = [n for n in (*omni, "dresser", "dresser mirror", "ottoman", *coco) if n not in rows]
+    assert not missing, missing
+    # Every entry beyond the synthetic demo's states where its numbers come from.
+    records = json.loads(BUILTIN_PRIORS_PATH.read_text())["priors"]
+    demo = {s.name for s in (*CATEGORIES, *STREET_CATEGORIES)} | {"tv", "laptop", "book", "person", "potted plant"}
+    for rec in records:
+        if rec["category"] not in demo:
+            assert re.match(r"\[(omni3d|coco)(, coco)?\] \S", rec.get("note", "")), rec["category"]
+    # The furniture of real bedrooms: a bed with its headboard, a dresser with a mirror on top.
+    assert rows["night stand"].longest_max <= 1.0 and rows["nightstand"].longest_max == rows["night stand"].longest_max
+    assert rows["dresser"].middle_max >= 2.0 and rows["dresser"].shortest_max <= 0.7
+
+
+def test_builtin_priors_cover_the_indoor_preset():
+    """The indoor preset's pieces (real sizes) pass the absolute size check of their label's prior."""
+    from datagen.synth.furniture import INDOOR_CATEGORIES
+
+    rows = {r.category_id: r for r in builtin_prior_rows()}
+    for spec in INDOOR_CATEGORIES:
+        p = rows[spec.category]
+        lo = sorted([spec.size_u[0], spec.size_v[0], spec.size_z[0]])
+        hi = sorted([spec.size_u[1], spec.size_v[1], spec.size_z[1]])
+        t = 1.5 if p.size_class == "fixed" else 3.0
+        for axis, a, b in zip(("shortest", "middle", "longest"), lo, hi, strict=True):
+            if axis == "shortest" and (p.is_flat or p.is_elongated):
+                continue
+            assert getattr(p, f"{axis}_min") / t <= a and b <= getattr(p, f"{axis}_max") * t, (spec.name, axis)
 
 
 def test_priors_stage_offline_by_default_and_llm_backend(tmp_path):

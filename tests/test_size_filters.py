@@ -14,6 +14,7 @@ from datagen.engine.runner import run_stages
 from datagen.filters.sizes import PART, run_size_filters
 from datagen.geometry.boxes import box_corners, rot_y
 from datagen.priors import effective_priors, import_priors
+from datagen.priors.table import builtin_prior_rows
 from datagen.store import Workspace
 from schemas import AnnotationRow, RotatedCandidateRow, SizePriorRow, arrow_schema, rows_to_table
 from schemas.candidates import FilterResultRow
@@ -201,7 +202,8 @@ def test_generators_and_builtin_priors(tmp_path):
     assert ("a1|tight_pca_baseline", "size_absolute") not in res
     # Builtin priors cover the demo's categories and their synonyms (couch -> sofa).
     assert res[("s1|ransac_pca", "size_absolute")]["passed"] and res[("c1|ransac_pca", "size_absolute")]["passed"]
-    assert out.summary["without_prior"] == 0 and out.summary["priors_by_origin"] == {"builtin": 66}
+    n_builtin = len(builtin_prior_rows())
+    assert out.summary["without_prior"] == 0 and out.summary["priors_by_origin"] == {"builtin": n_builtin}
     out, res = run(ws, ["priors.builtin=false"])
     assert out.summary["without_prior"] == 4 and res == {}
 

@@ -27,7 +27,7 @@ class DepthNoise:
 
     Structured-light effects (all off at their defaults; the ``indoor`` preset turns them on):
     ``shadow_baseline_m`` > 0: the projector sits that far left of the camera (Kinect v1: 7.5 cm),
-    so the background just left of a nearer surface, where the projector's pattern is blocked, has
+    so the background just right of a nearer surface, where the projector's pattern is blocked, has
     no depth (a pixel at depth z is shadowed when the pixel k columns to its left is nearer than
     z f b / (f b + k z), f the focal length in px); ``edge_hole_prob``: a pixel on a depth step
     drops out with this probability (before the flying-pixel draw); dark surfaces drop out with
