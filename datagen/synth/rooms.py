@@ -66,6 +66,9 @@ P_WALL = {"bed": 0.9, "dresser": 0.85, "bookcase": 0.9, "desk": 0.7, "sofa": 0.6
 # projected box (the scene layout's default, ``truncated_above``, would leave large pieces only
 # far away).
 WALL_MAX_TRUNCATION = 0.3
+# No annotated room piece is cut by the view by more than this share of its projected box (edge
+# mode included): heavier cuts leave a sliver that real indoor sets mark as ignored.
+ROOM_MAX_TRUNCATION = 0.5
 # Where a mode finds no spot: a room's pieces end up seen cut by the view rather than left out.
 ROOM_FALLBACK_MODES: dict[str, tuple[str, ...]] = {
     "free": ("wall", "behind", "edge"), "wall": ("free", "behind", "edge"), "behind": ("free", "edge"),
@@ -107,6 +110,12 @@ def _propose_beside(spec: CategorySpec, mesh, host: PlacedObject, rng: Rng) -> P
         yaw = float(np.arctan2(-d[0], d[1])) + float(rng.uniform(-0.15, 0.15))
     p = host.base_w[:2] + A @ local
     return PlacedObject(spec, mesh, np.array([p[0], p[1], 0.0]), yaw, "beside")
+
+
+def _cut_at_most(obj: PlacedObject, scene: Scene, max_truncation: float) -> bool:
+    """The view cuts at most ``max_truncation`` of the object's projected box."""
+    proj = projected_box(obj, scene.camera)
+    return proj is not None and truncation_of(proj, scene.camera.width, scene.camera.height) <= max_truncation
 
 
 def _fits_beside(obj: PlacedObject, scene: Scene, others: list[PlacedObject]) -> bool:
@@ -235,7 +244,8 @@ def sample_room_scene(
             for _ in range(TRIES_PER_OBJECT):
                 cand = _propose_floor(spec, mesh, scene, rng, m, placed)
                 fit_preset = wall_preset if m == "wall" else preset
-                if cand is not None and _fits(cand, scene, placed, placed_boxes, fit_preset):
+                if cand is not None and _fits(cand, scene, placed, placed_boxes, fit_preset) and _cut_at_most(
+                        cand, scene, ROOM_MAX_TRUNCATION):
                     break
                 cand = None
             if cand is not None:
@@ -256,7 +266,8 @@ def sample_room_scene(
         if cand is None:  # no host or no room beside it: anywhere, as any piece
             for _ in range(TRIES_PER_OBJECT):
                 c = _propose_floor(spec, mesh, scene, rng, "free", placed)
-                if c is not None and _fits(c, scene, placed, placed_boxes, preset):
+                if c is not None and _fits(c, scene, placed, placed_boxes, preset) and _cut_at_most(
+                        c, scene, ROOM_MAX_TRUNCATION):
                     cand = c
                     break
         if cand is None:
