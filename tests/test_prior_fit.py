@@ -193,3 +193,47 @@ def test_prior_fit_rows_carry_diagnostics(sparse_ws):
     keys = {k for k, _ in d} if isinstance(d, list) else set(d)
     assert {"loss", "loss_rays", "loss_free_space", "loss_prior", "extend_v_m"} <= keys
     assert isinstance(t, pa.Table)
+
+
+def _bed_without_headboard_depth(K, size):
+    """A bed (W 1.6, H 1.2 with its headboard, L 2.1) 1.4 m below the camera; its depth shows only the
+    mattress block (0.55 m high: the front face and the top), the headboard at the far side gave none
+    (dark or specular). Returns (obj, depth, box2d of the whole bed, center, dims, R, g, floor)."""
+    from datagen.geometry.boxes import box_corners
+
+    g = gravity_from_roll_pitch(0.0, np.deg2rad(15.0))
+    Rw = gravity_aligned_frame(g)
+    cam_h, dims = 1.4, np.array([1.6, 1.2, 2.1])
+    center = Rw.T @ np.array([0.1, cam_h - dims[1] / 2, 3.6])
+    R = upright_rotation(g, 0.0)
+    mattress = np.array([dims[0] - 0.08, 0.55, dims[2]])
+    c_m = Rw.T @ np.array([0.1, cam_h - 0.55 / 2, 3.6 - 0.04])
+    P = _box_face_points(mattress, 0.0, g, c_m, ["-z", "top"], 500, 0.003, np.random.default_rng(4))
+    uv = project_points(P, K)
+    w, h = size
+    depth = np.zeros((h, w), dtype=np.float32)
+    ij = np.round(uv).astype(int)
+    depth[ij[:, 1], ij[:, 0]] = P[:, 2]
+    cuv = project_points(box_corners(center, dims, R), K)
+    box2d = np.array([cuv[:, 0].min(), cuv[:, 1].min(), cuv[:, 0].max(), cuv[:, 1].max()])
+    obj = ObjectPoints(points=P, anchors=P[:256], n_points=len(P), occlusion_ratio=0.0, source="box_dense",
+                       box_xyxy=box2d, K=K, image_size=size)
+    return obj, depth, box2d, center, dims, R, g, (g, cam_h)
+
+
+def test_headboard_without_depth_the_box_rises_to_the_2d_box_top():
+    """Issue 21 (beds fitted 0.45-0.9 m high against 1.4-2.0 m): the 2D box reaches well above the
+    mattress's points, so the piece continues upward; the top grows to the prior's height."""
+    K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+    obj, depth, box2d, center, dims, R, g, floor = _bed_without_headboard_depth(K, (640, 480))
+    assert box2d[1] > 0  # not truncated at the image top: only the 2D box says the bed continues up
+    bed = {"shortest_min": 0.25, "shortest_max": 1.4, "middle_min": 0.7, "middle_max": 2.2, "longest_min": 1.2,
+           "longest_max": 2.5}  # the builtin bed prior
+    fit = fit_prior_box(obj, g, bed, K, box2d, PriorFitConfig(), np.random.default_rng(0), floor=floor,
+                        depth_m=depth)
+    assert fit.dimensions[1] > 0.95, fit.dimensions
+    assert _iou(fit, center, dims, R) > 0.6
+    # Without the rule (the old behaviour: only a box touching the image top grows upward).
+    old = fit_prior_box(obj, g, bed, K, box2d, PriorFitConfig(top_gap_rel=None), np.random.default_rng(0),
+                        floor=floor, depth_m=depth)
+    assert old.dimensions[1] < 0.7 and _iou(old, center, dims, R) < _iou(fit, center, dims, R) - 0.1

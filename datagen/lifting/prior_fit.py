@@ -18,13 +18,20 @@ axis-aligned interval [lo, hi] (3,) over (u, y, v).
    mean size times ``size_factors``; the prior is on sorted axes, so any of them may be any box
    axis) that exceeds it, placed at ``n_offsets`` positions from "all the extension on the low
    side" to "all on the high side". Height: bottom at the visible bottom or on the floor plane,
-   the top kept or extended upwards (truncated at the image top), never below the floor.
+   the top kept or extended upwards when the piece continues above what the points show: the 2D
+   box touches the image top (truncated), or its top edge lies above the visible extent's
+   projected top by more than ``top_gap_rel`` of its height (a headboard, a dresser's mirror, a
+   lamp shade the depth lost); never below the floor.
 4. Every placement (the product of the options, for each yaw) is scored; lower is better:
    - rays (OVM3D-Det): each object point should be where its camera ray enters the box,
      residual |t_enter - range| (or the point's distance to the box when its ray misses it),
      over the tolerance, capped at ``residual_cap``, averaged;
    - free space: depth-map pixels around the 2D box whose ray enters the box but whose measured
      range lies beyond the entry (we see through the box), per object pixel;
+   - a top grown past the points (the upward rule of step 3) is unseen content: the point rays
+     and the entry rule above meet the box only up to the points' top, and a pixel counts as
+     seen through the grown part only when it lies beyond the whole box (the air above a
+     mattress, in front of its headboard, is inside a bed's box);
    - 2D: the gaps the image-clipped projection leaves inside the 2D box (it must cover it), and
      its overshoot past the 2D box times (1 - occlusion ratio) (the box is modal: an occluded
      object's projection may pass it);
@@ -95,14 +102,16 @@ def _safe_inv(d: np.ndarray) -> np.ndarray:
 
 def _ray_terms(
     lo: np.ndarray, hi: np.ndarray, P: np.ndarray, r: np.ndarray, eps: np.ndarray, Dw: np.ndarray,
-    rw: np.ndarray, epsw: np.ndarray, cap: float, chunk: int,
+    rw: np.ndarray, epsw: np.ndarray, cap: float, chunk: int, lo_points: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """(mean capped point residual (M,), seen-through pixel count (M,)) of M boxes; see module docstring.
 
     lo, hi (M, 3) box-frame bounds m; P (N, 3) object points in the box frame, r (N,) their ranges
     m, eps (N,) tolerances m; Dw (Q, 3) unit rays of the free-space pixels in the box frame, rw
-    (Q,) their measured ranges m, epsw (Q,) tolerances m.
+    (Q,) their measured ranges m, epsw (Q,) tolerances m. lo_points (M, 3): the lower bounds the
+    point rays are tested against (default lo; a box grown upward past its points keeps their top).
     """
+    lo_p = lo if lo_points is None else lo_points
     M = lo.shape[0]
     inv_p = _safe_inv(P / r[:, None])[None]
     inv_w = _safe_inv(Dw)[None]
@@ -110,41 +119,50 @@ def _ray_terms(
     free = np.zeros(M)
     step = max(1, chunk // max(P.shape[0] + Dw.shape[0], 1))
     for a in range(0, M, step):
-        L, H = lo[a:a + step, None, :], hi[a:a + step, None, :]
-        tn, tf = ray_box_entry(L, H, inv_p)
+        L, H, Lp = lo[a:a + step, None, :], hi[a:a + step, None, :], lo_p[a:a + step, None, :]
+        tn, tf = ray_box_entry(Lp, H, inv_p)
         hit = (tn <= tf) & (tf > 0)
         e_hit = np.abs(np.maximum(tn, 0.0) - r[None])
-        e_miss = np.linalg.norm(np.maximum(np.maximum(L - P[None], P[None] - H), 0.0), axis=-1)
+        e_miss = np.linalg.norm(np.maximum(np.maximum(Lp - P[None], P[None] - H), 0.0), axis=-1)
         e = np.where(hit, e_hit, e_miss) / eps[None]
         own[a:a + step] = np.minimum(e, cap).mean(1)
         if Dw.shape[0]:
-            tn, tf = ray_box_entry(L, H, inv_w)
-            hit = (tn <= tf) & (tf > 0)
-            through = (rw[None] - np.maximum(tn, 0.0)) / epsw[None] - 1.0
-            free[a:a + step] = np.where(hit, np.clip(through, 0.0, 1.0), 0.0).sum(1)
+            tn, tf = ray_box_entry(Lp, H, inv_w)
+            through = np.where((tn <= tf) & (tf > 0), np.clip((rw[None] - np.maximum(tn, 0.0)) / epsw[None] - 1.0,
+                                                               0.0, 1.0), 0.0)
+            if lo_points is not None:
+                # The part grown above the points may hold anything (air above a mattress, in front of
+                # its headboard): only a pixel seen through it whole counts.
+                tn, tf = ray_box_entry(L, H, inv_w)
+                whole = np.clip((rw[None] - tf) / epsw[None] - 1.0, 0.0, 1.0)
+                through = np.maximum(through, np.where((tn <= tf) & (tf > 0), whole, 0.0))
+            free[a:a + step] = through.sum(1)
     return own, free
 
 
 def _grid_ray_terms(
     opts: tuple[np.ndarray, np.ndarray, np.ndarray], P: np.ndarray, eps: np.ndarray, Dw: np.ndarray, rw: np.ndarray,
-    epsw: np.ndarray, cap: float, chunk: int,
+    epsw: np.ndarray, cap: float, chunk: int, y_points: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """:func:`_ray_terms` of every box of a product grid: (own, free), each (nU, nY, nV).
 
     opts: intervals (nU, 2), (nY, 2), (nV, 2) m along u, y, v; the box (i, j, k) is
     U[i] x Y[j] x V[k]. The slab test and the point-to-box distance factor over the axes, so the
-    per-axis parts are computed once per interval and combined by broadcasting.
+    per-axis parts are computed once per interval and combined by broadcasting. y_points (nY, 2):
+    the height intervals the point rays are tested against (default Y).
     """
     r = np.linalg.norm(P, axis=1)
     inv_p = _safe_inv(P / r[:, None])
     inv_w = _safe_inv(Dw)
     per_axis_p, per_axis_w = [], []
     for a, A in enumerate(opts):
-        t0, t1 = A[:, :1] * inv_p[None, :, a], A[:, 1:] * inv_p[None, :, a]
-        dist = np.maximum(np.maximum(A[:, :1] - P[None, :, a], P[None, :, a] - A[:, 1:]), 0.0)
+        Ap = y_points if (a == 1 and y_points is not None) else A
+        t0, t1 = Ap[:, :1] * inv_p[None, :, a], Ap[:, 1:] * inv_p[None, :, a]
+        dist = np.maximum(np.maximum(Ap[:, :1] - P[None, :, a], P[None, :, a] - Ap[:, 1:]), 0.0)
         per_axis_p.append((np.minimum(t0, t1), np.maximum(t0, t1), dist ** 2))
         w0, w1 = A[:, :1] * inv_w[None, :, a], A[:, 1:] * inv_w[None, :, a]
-        per_axis_w.append((np.minimum(w0, w1), np.maximum(w0, w1)))
+        wp0, wp1 = Ap[:, :1] * inv_w[None, :, a], Ap[:, 1:] * inv_w[None, :, a]
+        per_axis_w.append((np.minimum(w0, w1), np.maximum(w0, w1), np.minimum(wp0, wp1), np.maximum(wp0, wp1)))
     (ulo, uhi, ud), (ylo, yhi, yd), (vlo, vhi, vd) = per_axis_p
     nU, nY, nV = (len(A) for A in opts)
     own = np.empty((nU, nY, nV))
@@ -159,11 +177,17 @@ def _grid_ray_terms(
         e_miss = np.sqrt(ud[s, None, None] + yd[None, :, None] + vd[None, None])
         own[s] = np.minimum(np.where(hit, e_hit, e_miss) / eps, cap).mean(-1)
         if Dw.shape[0]:
-            (wulo, wuhi), (wylo, wyhi), (wvlo, wvhi) = per_axis_w
-            tn = np.maximum(np.maximum(wulo[s, None, None], wylo[None, :, None]), wvlo[None, None])
-            tf = np.minimum(np.minimum(wuhi[s, None, None], wyhi[None, :, None]), wvhi[None, None])
-            through = (rw - np.maximum(tn, 0.0)) / epsw - 1.0
-            free[s] = np.where((tn <= tf) & (tf > 0), np.clip(through, 0.0, 1.0), 0.0).sum(-1)
+            (wulo, wuhi, _, _), (wylo, wyhi, wyplo, wyphi), (wvlo, wvhi, _, _) = per_axis_w
+            # As _ray_terms: entering the box up to the points' top, or passing the grown box whole.
+            tn = np.maximum(np.maximum(wulo[s, None, None], wyplo[None, :, None]), wvlo[None, None])
+            tf = np.minimum(np.minimum(wuhi[s, None, None], wyphi[None, :, None]), wvhi[None, None])
+            through = np.where((tn <= tf) & (tf > 0), np.clip((rw - np.maximum(tn, 0.0)) / epsw - 1.0, 0.0, 1.0), 0.0)
+            if y_points is not None:
+                tn = np.maximum(np.maximum(wulo[s, None, None], wylo[None, :, None]), wvlo[None, None])
+                tf = np.minimum(np.minimum(wuhi[s, None, None], wyhi[None, :, None]), wvhi[None, None])
+                whole = np.clip((rw - tf) / epsw - 1.0, 0.0, 1.0)
+                through = np.maximum(through, np.where((tn <= tf) & (tf > 0), whole, 0.0))
+            free[s] = through.sum(-1)
     return own, free
 
 
@@ -207,7 +231,7 @@ def placement_losses(
     lo: np.ndarray, hi: np.ndarray, theta: float, Rw: np.ndarray, P: np.ndarray, eps: np.ndarray, Dw: np.ndarray,
     rw: np.ndarray, epsw: np.ndarray, n_norm: float, K: np.ndarray, box_xyxy: np.ndarray, rect: np.ndarray | None,
     occlusion: float, mn: np.ndarray, mx: np.ndarray, cfg: PriorFitConfig,
-    ray_terms: tuple[np.ndarray, np.ndarray] | None = None,
+    ray_terms: tuple[np.ndarray, np.ndarray] | None = None, lo_points: np.ndarray | None = None,
 ) -> dict[str, np.ndarray]:
     """Loss terms (each (M,)) and their weighted sum ``total`` for M upright boxes sharing yaw theta.
 
@@ -217,11 +241,12 @@ def placement_losses(
     object's pixel count among those pixels (free-space normaliser); K (3, 3) px; box_xyxy (4,)
     px the 2D box; rect (4,) px the image rect or None; occlusion in [0, 1]; mn, mx (3,) m sorted
     prior ranges. ray_terms: the (rays, seen-through count) pair when already computed (by
-    :func:`_grid_ray_terms`), else it is computed here.
+    :func:`_grid_ray_terms`), else it is computed here; lo_points (M, 3) the lower bounds the point
+    rays see (default lo: see :func:`_ray_terms`).
     """
     if ray_terms is None:
         r = np.linalg.norm(P, axis=1)
-        ray_terms = _ray_terms(lo, hi, P, r, eps, Dw, rw, epsw, cfg.residual_cap, cfg.chunk)
+        ray_terms = _ray_terms(lo, hi, P, r, eps, Dw, rw, epsw, cfg.residual_cap, cfg.chunk, lo_points)
     own, free = ray_terms
     free = free / max(n_norm, 1.0)
     cover, over = _box_terms(_projected_xyxy(lo, hi, theta, Rw, K), box_xyxy, rect, cfg.cover_tol_px)
@@ -288,6 +313,19 @@ def _height_options(y_top: float, y_bot: float, y_floor: float | None, sizes: np
     return np.unique(np.round(o, 4), axis=0)
 
 
+def _box_continues_up(lo_v: np.ndarray, hi_v: np.ndarray, theta: float, Rw: np.ndarray, K: np.ndarray,
+                      box: np.ndarray, cfg: PriorFitConfig) -> bool:
+    """True when the 2D box (4,) px reaches above the projected top of the visible extent [lo_v, hi_v]
+    (3,) m (box frame of yaw theta) by more than ``top_gap_rel`` of the box's height: the piece
+    continues upward beyond its points (a headboard or a mirror without depth, a shade cut off)."""
+    if cfg.top_gap_rel is None:
+        return False
+    proj = _projected_xyxy(lo_v[None], hi_v[None], theta, Rw, K)[0]
+    if not np.all(np.isfinite(proj)):
+        return False
+    return bool(proj[1] - box[1] > cfg.top_gap_rel * max(box[3] - box[1], 1.0))
+
+
 def _free_space_rays(
     depth_m: np.ndarray | None, K: np.ndarray, box: np.ndarray, cfg: PriorFitConfig, rng: np.random.Generator,
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -317,7 +355,8 @@ def _free_space_rays(
 class _YawBlock:
     """The placements of one yaw hypothesis: theta rad; lo, hi (M, 3) m box-frame bounds; coarse
     (M,) losses; points (N, 3) m and free-space rays (Q, 3) unit in the box frame; the visible
-    extent lo_visible, hi_visible (3,) m; y_floor m or None; visible: index of the visible-extent box."""
+    extent lo_visible, hi_visible (3,) m; y_floor m or None; visible: index of the visible-extent box;
+    lo_points (M, 3) m the lower bounds the point rays see (the top clipped to the points' when it grew up)."""
 
     theta: float
     lo: np.ndarray
@@ -329,6 +368,7 @@ class _YawBlock:
     hi_visible: np.ndarray
     y_floor: float | None
     visible: int
+    lo_points: np.ndarray | None
 
 
 def fit_prior_box(
@@ -387,6 +427,7 @@ def fit_prior_box(
         Pb = _to_box_frame(Pw, theta)
         lo_v = np.quantile(Pb, q, axis=0)
         hi_v = np.quantile(Pb, 1.0 - q, axis=0)
+        grows_up = touches_top or _box_continues_up(lo_v, hi_v, theta, Rw, K, box, cfg)
         y_floor = None
         if floor is not None:
             n_w = Rw @ np.asarray(floor[0], dtype=np.float64)
@@ -397,20 +438,24 @@ def fit_prior_box(
                 y_floor = (float(floor[1]) - n_w[0] * xc - n_w[2] * zc) / n_w[1]
         U = _axis_options(lo_v[0], hi_v[0], sizes, cfg)
         V = _axis_options(lo_v[2], hi_v[2], sizes, cfg)
-        Y = _height_options(float(lo_v[1]), float(hi_v[1]), y_floor, sizes, touches_top, cfg)
+        Y = _height_options(float(lo_v[1]), float(hi_v[1]), y_floor, sizes, grows_up, cfg)
         iu, iy, iv = (a.ravel() for a in np.meshgrid(np.arange(len(U)), np.arange(len(Y)), np.arange(len(V)),
                                                      indexing="ij"))
+        # A top grown past the points is unseen content (a headboard, a mirror without depth): the
+        # points' rays meet the box as it is up to their own top; free space and the 2D box see it all.
+        Y_pts = np.stack([np.maximum(Y[:, 0], lo_v[1]), Y[:, 1]], 1) if grows_up else None
         lo = np.stack([U[iu, 0], Y[iy, 0], V[iv, 0]], 1)
         hi = np.stack([U[iu, 1], Y[iy, 1], V[iv, 1]], 1)
+        lo_pts = None if Y_pts is None else np.stack([U[iu, 0], Y_pts[iy, 0], V[iv, 0]], 1)
         # U[0], V[0] are the visible intervals; Y's visible one is wherever np.unique sorted it.
         jy = int(np.argmin(np.abs(Y - np.round([lo_v[1], hi_v[1]], 4)).sum(1)))
         Du = _to_box_frame(Xfw, theta) / np.maximum(rf, 1e-9)[:, None]
         grid = _grid_ray_terms((U, Y, V), Pb[i_c], eps[i_c], Du[i_f], rf[i_f], epsf[i_f], cfg.residual_cap,
-                               cfg.chunk)
+                               cfg.chunk, y_points=Y_pts)
         coarse = placement_losses(lo, hi, theta, Rw, Pb[i_c], eps[i_c], Du[i_f], rf[i_f], epsf[i_f], n_norm_c,
                                   K, box, rect, obj.occlusion_ratio, mn, mx, cfg,
                                   ray_terms=(grid[0].ravel(), grid[1].ravel()))["total"]
-        blocks.append(_YawBlock(theta, lo, hi, coarse, Pb, Du, lo_v, hi_v, y_floor, jy * len(V)))
+        blocks.append(_YawBlock(theta, lo, hi, coarse, Pb, Du, lo_v, hi_v, y_floor, jy * len(V), lo_pts))
 
     # The best placements over every yaw (and each yaw's visible-extent box), rescored on all
     # points and pixels.
@@ -421,8 +466,9 @@ def fit_prior_box(
     for blk in blocks:
         sel = np.flatnonzero(blk.coarse <= cut)
         sel = np.concatenate([[blk.visible], sel[sel != blk.visible]])
+        lo_pts = None if blk.lo_points is None else blk.lo_points[sel]
         terms = placement_losses(blk.lo[sel], blk.hi[sel], blk.theta, Rw, blk.points, eps, blk.rays, rf, epsf,
-                                 n_norm, K, box, rect, obj.occlusion_ratio, mn, mx, cfg)
+                                 n_norm, K, box, rect, obj.occlusion_ratio, mn, mx, cfg, lo_points=lo_pts)
         k = int(np.argmin(terms["total"]))
         if best is None or terms["total"][k] < best[0]:
             best = (float(terms["total"][k]), blk, k, terms, sel)

@@ -50,6 +50,12 @@ class PriorFitConfig(Section):
         0.15, ge=0.0, description="a bottom option down to the floor plane is offered when the visible bottom is "
         "within this distance (m) of it, or the prior's height needs it",
     )
+    top_gap_rel: float | None = Field(
+        0.1, gt=0.0, description="(issue 21) the top may grow upwards to a target size when the 2D box's top edge "
+        "lies above the visible points' projected top by more than this share of the box's height (a headboard, a "
+        "mirror on a dresser, a shade the points lost: the piece continues upward), as when the box touches the "
+        "image top; none: only at the image top",
+    )
     floor_tol_m: float = Field(0.03, ge=0.0, description="a box may reach this far (m) below the floor plane")
     residual_cap: float = Field(
         3.0, gt=0.0, description="per-point ray residuals (in units of the tolerance) are capped here (robust loss)"
