@@ -332,8 +332,10 @@ def test_box_path_does_not_take_the_wall_seen_between_a_tables_legs() -> None:
     args = (depth.astype(np.float32), _K(w, h), box, None, None)
     obj = extract_object_points(*args, ObjectPointsConfig(), np.random.default_rng(0), gravity=g, floor=(g, 1.2))
     assert _inside(obj.points, [-0.6, 0.2, 3.0], [0.6, 1.2, 3.4], tol=0.05).mean() > 0.95
-    off = extract_object_points(*args, ObjectPointsConfig(exclude_holes=False), np.random.default_rng(0), gravity=g,
-                                floor=(g, 1.2))
+    # Keeping the cells in front of a step (edge_far_side_only) keeps the legs whole, which wins this
+    # scene even without the hole rule; with both-sided steps the wall wins without it.
+    off = extract_object_points(*args, ObjectPointsConfig(exclude_holes=False, edge_far_side_only=False),
+                                np.random.default_rng(0), gravity=g, floor=(g, 1.2))
     assert _inside(off.points, [-0.6, 0.2, 3.0], [0.6, 1.2, 3.4], tol=0.05).mean() < 0.1
 
 
@@ -492,3 +494,37 @@ def test_sparse_path_on_scan_rows_removes_floor_and_wall(max_returns: int) -> No
     assert _inside(obj.points, lo, hi, tol=0.04).all()
     n_obj = int((m & (scan > 0)).sum())
     assert obj.points.shape[0] >= (0.8 if max_returns > 1000 else 0.5) * n_obj
+
+
+def test_box_path_keeps_a_lamps_thin_pole_with_its_shade() -> None:
+    """Issue 21 (a lamp, a shade on a thin pole, scored 0): a floor lamp 2 m away, 1 m in front of a
+    wall that fills most of its box; the pole (2.5 cm, ~2.5 px) is narrower than the denoising
+    window. The window median gave the pole the wall's depth and a depth step dropped the cells on
+    both of its sides, so the shade lost its link to the base and the shade alone (0.3 m) was
+    chosen. The band median keeps the pole's depth, the step drops only the cells behind it: the
+    points span shade, pole and base (1.5 m). Either rule alone is not enough here."""
+    w, h, f = 160, 266, 200.0
+    K = np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1.0]])
+    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    d = np.stack([(u - K[0, 2]) / f, (v - K[1, 2]) / f, np.ones_like(u)], -1)
+    parts = [([-0.15, 1.17, 1.9], [0.15, 1.2, 2.2]),  # base
+             ([-0.0125, -0.05, 2.0375], [0.0125, 1.17, 2.0625]),  # pole
+             ([-0.2, -0.3, 1.85], [0.2, 0.0, 2.25])]  # shade
+    with np.errstate(divide="ignore"):
+        t_floor = np.where(d[..., 1] > 0, 1.2 / d[..., 1], np.inf)
+    T = np.stack([np.full((h, w), 3.0), t_floor, *[_box_t(d, np.asarray(lo), np.asarray(hi)) for lo, hi in parts]])
+    depth = (T.min(axis=0) + np.random.default_rng(0).normal(0, 0.01, (h, w))).astype(np.float32)
+    box = _bbox(np.argmin(T, axis=0) >= 2)
+    g = np.array([0.0, 1.0, 0.0])
+    lamp_lo, lamp_hi = [-0.2, -0.3, 1.85], [0.2, 1.2, 2.25]
+
+    def span(cfg: ObjectPointsConfig) -> float:
+        P = extract_object_points(depth, K, box, None, None, cfg, np.random.default_rng(0), gravity=g,
+                                  floor=(g, 1.2)).points
+        assert _inside(P, lamp_lo, lamp_hi, tol=0.05).mean() > 0.95
+        return float(np.quantile(P[:, 1], 0.98) - np.quantile(P[:, 1], 0.02))
+
+    assert span(ObjectPointsConfig()) > 1.3
+    assert span(ObjectPointsConfig(edge_far_side_only=False, thin_min_support=0)) < 0.5  # before the fix
+    assert span(ObjectPointsConfig(edge_far_side_only=False)) < 0.5
+    assert span(ObjectPointsConfig(thin_min_support=0)) < 0.5

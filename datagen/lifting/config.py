@@ -33,6 +33,11 @@ class ObjectPointsConfig(Section):
         0.001, ge=0.0, description="(ours) denoise only when the measured depth noise (robust std of depth - "
         "window median) exceeds this share of the depth",
     )
+    thin_min_support: int = Field(
+        5, ge=0, description="(issue 21) box-only path: a pixel whose window holds at least this many pixels within "
+        "the step threshold of its own, nearer depth takes their median, not the window's (a pole narrower than the "
+        "window keeps its depth instead of the wall's); 0 = plain window median",
+    )
     # Box path: background removal.
     box_grid_px: int = Field(
         96, gt=8, description="box-only path: the box is segmented on a grid of about this many cells per side"
@@ -41,6 +46,12 @@ class ObjectPointsConfig(Section):
         0.04, gt=0.0, description="box-only path: depth step between grid neighbours, as a share of depth, that cuts"
     )
     edge_abs_m: float = Field(0.04, gt=0.0, description="box-only path: smallest depth step (m) that cuts")
+    edge_far_side_only: bool = Field(
+        True, description="(issue 21) box-only path: a depth step drops only the cells behind it, so a thin near "
+        "part (a lamp's pole, a shade's rim, a chair's leg) keeps the cells at its outline and stays linked to what it "
+        "holds up; a flying pixel between two surfaces lies behind the near one and still goes; false: both sides of "
+        "a step are dropped",
+    )
     min_component_share: float = Field(
         0.02, ge=0.0, description="box-only path: smooth-depth regions smaller than this share of the box are dropped"
     )

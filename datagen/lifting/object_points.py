@@ -10,7 +10,8 @@ Two sources:
   pixels, where depth mixes object and background, do not enter, while a thin or tiny mask keeps
   most of its pixels).
 - ``"box"`` (Objects365, V3Det: no mask): the box is segmented on a coarse pixel grid into regions
-  of smooth depth (cut at depth discontinuities) after removing the support plane (the floor or
+  of smooth depth (cut at depth discontinuities: the cells behind a step are dropped, those in
+  front kept, so a lamp's pole a cell or two wide survives) after removing the support plane (the floor or
   the table the object stands on, which meets the object without a depth step); the region that
   is large and near wins, regions at a similar depth join it. Wall and floor behind the object
   therefore stay out.
@@ -177,6 +178,31 @@ def window_median_depth(
     dy, dx = np.meshgrid(o, o, indexing="ij")
     vals = Dp[(rows + radius)[:, None] + dy.ravel()[None], (cols + radius)[:, None] + dx.ravel()[None]]
     return row_nanmedian(vals)
+
+
+def thin_near_median_depth(
+    D: np.ndarray, support: np.ndarray, rows: np.ndarray, cols: np.ndarray, radius: int, band_m: np.ndarray,
+    min_support: int,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Median of the window pixels within ``band_m`` of each pixel's own depth, and their count.
+
+    D (h, w) m, support (h, w) bool, rows / cols (n,) int, radius px, band_m (n,) m. Returns
+    (median (n,) m, NaN with fewer than ``min_support`` such pixels; count (n,) int). A pole or
+    a leg narrower than the window loses the plain median to the wall behind it, but its own
+    column of pixels agrees within the band; a flying pixel (a random mix of two surfaces) has
+    few pixels at its own depth.
+    """
+    rows = np.asarray(rows, dtype=np.int64)
+    cols = np.asarray(cols, dtype=np.int64)
+    Dp = np.pad(np.where(support, D, np.nan).astype(np.float32), radius, constant_values=np.nan)
+    o = np.arange(-radius, radius + 1)
+    dy, dx = np.meshgrid(o, o, indexing="ij")
+    vals = Dp[(rows + radius)[:, None] + dy.ravel()[None], (cols + radius)[:, None] + dx.ravel()[None]]
+    own = D[rows, cols].astype(np.float32)[:, None]
+    with np.errstate(invalid="ignore"):
+        vals = np.where(np.abs(vals - own) <= np.asarray(band_m, dtype=np.float32)[:, None], vals, np.nan)
+    n = np.isfinite(vals).sum(axis=1)
+    return np.where(n >= min_support, row_nanmedian(vals), np.nan), n
 
 
 def row_nanmedian(vals: np.ndarray) -> np.ndarray:
@@ -433,6 +459,16 @@ def _box_foreground(
         gr, gc = np.meshgrid(np.arange(0, h, s), np.arange(0, w, s), indexing="ij")
         Dg = np.zeros_like(depth_crop, dtype=np.float64)
         med = window_median_depth(depth_crop, valid_c, gr.ravel(), gc.ravel(), cfg.denoise_radius_px)
+        if cfg.thin_min_support > 0:
+            # A thin near part (a lamp's pole) loses the window median to the wall behind it: where
+            # enough of the window agrees with the pixel's own, nearer depth, that agreement's median.
+            zr = depth_crop[gr.ravel(), gc.ravel()].astype(np.float64)
+            band = np.maximum(cfg.edge_abs_m, cfg.edge_rel * zr)
+            near_med, _ = thin_near_median_depth(depth_crop, valid_c, gr.ravel(), gc.ravel(), cfg.denoise_radius_px,
+                                                 band, cfg.thin_min_support)
+            with np.errstate(invalid="ignore"):
+                thin = np.isfinite(near_med) & (med - near_med > band)
+            med = np.where(thin, near_med, med)
         keep = valid_c[gr.ravel(), gc.ravel()] & np.isfinite(med)
         kr, kc = gr.ravel()[keep], gc.ravel()[keep]
         Dg[kr, kc] = _denoised(depth_crop[kr, kc], med[keep], cfg)
@@ -469,14 +505,23 @@ def _box_foreground(
         # edge cells (depth steps and the flying pixels on them) are dropped, cutting the regions.
         thr = np.maximum(cfg.edge_abs_m, cfg.edge_rel * z) * np.sqrt(s) * edge_scale
         edge = np.zeros_like(cand)
-        dx = np.abs(np.diff(z, axis=1)) > np.minimum(thr[:, 1:], thr[:, :-1])
+        ddx, ddy = np.diff(z, axis=1), np.diff(z, axis=0)  # > 0: the right / lower cell is farther
+        dx = np.abs(ddx) > np.minimum(thr[:, 1:], thr[:, :-1])
         dx &= cand[:, 1:] & cand[:, :-1]
-        dy = np.abs(np.diff(z, axis=0)) > np.minimum(thr[1:], thr[:-1])
+        dy = np.abs(ddy) > np.minimum(thr[1:], thr[:-1])
         dy &= cand[1:] & cand[:-1]
-        edge[:, 1:] |= dx
-        edge[:, :-1] |= dx
-        edge[1:] |= dy
-        edge[:-1] |= dy
+        if cfg.edge_far_side_only:
+            # Only the cell behind a step goes: the regions are still cut, and a pole one or two
+            # cells wide in front of a wall keeps its cells (both sides dropped would erase it).
+            edge[:, 1:] |= dx & (ddx > 0)
+            edge[:, :-1] |= dx & (ddx < 0)
+            edge[1:] |= dy & (ddy > 0)
+            edge[:-1] |= dy & (ddy < 0)
+        else:
+            edge[:, 1:] |= dx
+            edge[:, :-1] |= dx
+            edge[1:] |= dy
+            edge[:-1] |= dy
         n_lab, lab = cv2.connectedComponents((cand & ~edge).astype(np.uint8), connectivity=4)
         if n_lab <= 1:
             return None
