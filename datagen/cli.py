@@ -757,8 +757,9 @@ def synth(
         "--sparse-depth", help="sparse LiDAR depth: without --preset the lidar preset (a spinning 64-beam scan of "
         "street scenes); the indoor presets keep their row pattern")] = False,
     preset: Annotated[str | None, typer.Option(
-        "--preset", help="default | eval (the pinned indoor benchmark) | lidar (KITTI-like street, 1242x375, "
-        "spinning LiDAR depth as uint16 mm)")] = None,
+        "--preset", help="default | eval (the pinned indoor benchmark) | indoor (real-shaped furniture in furnished "
+        "rooms, a tilted handheld Kinect-like RGB-D camera) | lidar (KITTI-like street, 1242x375, spinning LiDAR "
+        "depth as uint16 mm)")] = None,
     width: Annotated[int | None, typer.Option("--width", help="default: the preset's (640, lidar 1242)")] = None,
     height: Annotated[int | None, typer.Option("--height", help="default: the preset's (480, lidar 375)")] = None,
     camera_tilt_deg: Annotated[float | None, typer.Option(
@@ -767,7 +768,7 @@ def synth(
     """Render synthetic RGB-D scenes with ground-truth 3D boxes (COCO and Omni3D files).
 
     Example: datagen synth scenes --scenes 20 --seed 1 --preset eval; datagen synth kitti --preset lidar;
-    datagen synth tilted --camera-tilt-deg 20
+    datagen synth rooms --scenes 30 --seed 7 --preset indoor; datagen synth tilted --camera-tilt-deg 20
     """
     from datagen.synth import generate_scenes
 

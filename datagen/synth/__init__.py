@@ -1,5 +1,6 @@
 """Synthetic RGB-D scenes with exact 3D ground truth, rendered by Open3D raycasting: indoor rooms
-(presets ``default`` and ``eval``) and KITTI-like streets seen by a spinning LiDAR (``lidar``).
+(presets ``default`` and ``eval``), furnished rooms with real-shaped furniture (``indoor``) and
+KITTI-like streets seen by a spinning LiDAR (``lidar``).
 
 Each indoor scene is a room (floor, ceiling, two or three walls) with objects of 12 categories (box,
 cabinet, bed, table, chair, sofa, shelf, lamp, trash can, bottle, cup, monitor) built from
@@ -35,6 +36,37 @@ Eval preset (``EVAL_PRESET``, ``preset="eval"``), a pinned benchmark setting:
 
 The default preset draws 4-9 floor and 0-4 stacked objects, sizes uniform in the real-world
 ranges, the same noise models, and has no share targets.
+
+Indoor preset (``INDOOR_PRESET``, ``preset="indoor"``; :mod:`datagen.synth.rooms`,
+:mod:`datagen.synth.furniture`), real-shaped rooms as handheld RGB-D captures see them (issue 21):
+
+- Furniture built from parts: beds (frame on legs or a divan, mattress, duvet, pillows, a 0.9-1.6
+  m headboard, a footboard on half), dressers (a chest of drawers 0.72-1.0 m high, on three of four
+  a framed specular mirror standing on its back edge, up to 2.1 m), night stands, floor lamps (a
+  shade on a 1-1.5 cm pole) and table lamps (on night stands, dressers, tables, desks), chairs on
+  legs (a third with arms, a fifth office chairs on a five-star base), dining and coffee tables on
+  legs (labelled ``table``), desks, sofas (back, arms, cushions, feet), monitors on a stand
+  (specular screen), bookcases, ottomans. Clutter never annotated: rugs, pictures, plants, floor
+  boxes, books and mugs on tables. Sizes uniform in the real ranges of
+  :data:`datagen.synth.furniture.INDOOR_CATEGORIES`.
+- Rooms: bedroom (p 0.45), living room (0.25), study (0.2), dining room (0.1), each drawing its
+  pieces (:data:`datagen.synth.rooms.ROOM_TYPES`); beds, dressers, bookcases, desks and sofas mostly
+  against a wall, night stands beside a bed's head, chairs at a table's sides. No annotated piece
+  is cut by the view by more than half of its projected box.
+- Camera: handheld, 1.0-1.7 m high, roll within ±15°, pitch -5..15° (down positive), yaw ±25°,
+  fx = fy = 0.78-0.92 x width (a Kinect's ~58° horizontal field of view).
+- Depth (structured light, Kinect v1-like): sigma(z) = 0.0012 + 0.0019 (z - 0.4)^2 m; range
+  0.5-8 m; holes where the projector, 7.5 cm left of the camera, is shadowed by a nearer surface;
+  40 % of depth-edge pixels dropped (20 % of the rest flying); dark surfaces (albedo < 0.12) drop
+  out with probability up to 0.7, specular ones (mirrors, screens) 0.9; beyond 6 m the dropout
+  grows to 0.4 at 8 m; plus the default preset's random holes and grazing dropout.
+- GT boxes: gravity-aligned, around the whole mesh (headboard, mirror, shade and base included).
+- Measured (``synth --preset indoor --scenes 30``, seeds 7 / 11 / 5): annotated objects per image
+  4.0 / 3.9 / 3.9 (1-8), clutter pieces 3.9 / 4.3 / 3.8; 38 / 31 / 42 % occluded (visibility <
+  0.9), 51 / 42 / 46 % truncated (> 0.05; 16-20 % beyond 0.33: large pieces near a handheld
+  camera; the 25 % target is not reached); object depth median 3.3 / 3.3 / 3.1 m (10 % below
+  2.1-2.3 m, 10 % beyond 4.0-4.4 m, 1.1-5.9 m); valid depth pixels 94-95 % per set (83-99 % per
+  frame).
 
 Lidar preset (``LIDAR_PRESET``, ``preset="lidar"``; also ``sparse_depth=True`` with no preset), a
 KITTI-like driving frame (:mod:`datagen.synth.street`):
@@ -76,6 +108,7 @@ from pathlib import Path
 from datagen.synth.presets import (
     DEFAULT_PRESET,
     EVAL_PRESET,
+    INDOOR_PRESET,
     LIDAR_PRESET,
     PRESETS,
     DepthNoise,
@@ -90,6 +123,7 @@ from datagen.synth.writer import write_dataset
 __all__ = [
     "DEFAULT_PRESET",
     "EVAL_PRESET",
+    "INDOOR_PRESET",
     "LIDAR_PRESET",
     "PRESETS",
     "DepthNoise",
@@ -113,7 +147,7 @@ def generate_scenes(
 ) -> dict:
     """Render ``n_scenes`` scenes at ``width`` x ``height`` px into ``out_dir`` and return a summary.
 
-    ``preset``: None or "default", "eval" or "lidar" (see the module docstring). ``sparse_depth``
+    ``preset``: None or "default", "eval", "indoor" or "lidar" (see the module docstring). ``sparse_depth``
     writes LiDAR-like sparse depth instead of dense sensor depth: with no preset that is the lidar
     preset; the indoor presets keep their row pattern. ``width`` / ``height`` None: the preset's
     resolution (640 x 480; lidar 1242 x 375). The summary (JSON-able) holds the
