@@ -237,3 +237,21 @@ def test_headboard_without_depth_the_box_rises_to_the_2d_box_top():
     old = fit_prior_box(obj, g, bed, K, box2d, PriorFitConfig(top_gap_rel=None), np.random.default_rng(0),
                         floor=floor, depth_m=depth)
     assert old.dimensions[1] < 0.7 and _iou(old, center, dims, R) < _iou(fit, center, dims, R) - 0.1
+
+
+def test_ransac_pca_stops_a_lost_far_side_at_the_priors_length():
+    """Issue 21 (bed lengths overshooting to 3-4.3 m when the far side is lost): the mattress's
+    points leave the 2D box's top (the headboard) unfilled, and step 4 grew the far side until the
+    projection reached it; with the category's prior the grown length stops at its longest maximum."""
+    K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+    obj, _, _, center, dims, R, g, floor = _bed_without_headboard_depth(K, (640, 480))
+    bed = {"shortest_min": 0.25, "shortest_max": 1.4, "middle_min": 0.7, "middle_max": 2.2, "longest_min": 1.2,
+           "longest_max": 2.5}
+    free = fit_ransac_pca(obj, g, RansacPcaConfig(), np.random.default_rng(0), floor=floor)
+    capped = fit_ransac_pca(obj, g, RansacPcaConfig(), np.random.default_rng(0), floor=floor, prior=bed)
+    assert max(free.dimensions) > 4.0  # the failure: the frustum's end
+    assert max(capped.dimensions) <= 2.5 + 1e-6
+    assert _iou(capped, center, dims, R) > _iou(free, center, dims, R) + 0.1
+    off = fit_ransac_pca(obj, g, RansacPcaConfig(frustum_prior_cap=None), np.random.default_rng(0), floor=floor,
+                         prior=bed)
+    np.testing.assert_allclose(off.dimensions, free.dimensions)

@@ -234,6 +234,11 @@ class RansacPcaConfig(Section):
         2.5, ge=0.0, description="(ours) largest growth of a hidden side, as a multiple of the box's largest extent"
     )
     frustum_steps: int = Field(9, ge=2, description="(ours) grid values per grown side (joint grid, then refinement)")
+    frustum_prior_cap: float | None = Field(
+        1.0, gt=0.0, description="(issue 21) a hidden footprint side grows at most until that extent reaches the "
+        "category prior's longest maximum times this (a bed whose far side is lost stops at a bed's length instead "
+        "of running on to the frustum's end); none, or no prior: only frustum_max_growth bounds it",
+    )
     frustum_tol_px: float = Field(
         1.5, ge=0.0, description="(ours) gaps between projected and 2D box edges below this (px) do not count"
     )

@@ -1,6 +1,7 @@
 """The CPU candidate generators as backends (kind ``generator``, settings ``[candidates.<name>]``).
 
-- ``ransac_pca``: the paper's geometric fitter (:func:`datagen.lifting.ransac_pca.fit_ransac_pca`).
+- ``ransac_pca``: the paper's geometric fitter (:func:`datagen.lifting.ransac_pca.fit_ransac_pca`);
+  the category's size prior, when there is one, caps the growth of hidden sides.
 - ``prior_fit`` (ours): the visible part's box extended to the category's size prior
   (:func:`datagen.lifting.prior_fit.fit_prior_box`); objects of a category without a prior get no
   candidate. Priors are the workspace's effective ones (user > llm > builtin), read at setup.
@@ -27,8 +28,24 @@ class RansacPca(CandidateGenerator):
     description = "RANSAC plane + PCA footprint fit on the object's points, gravity-aligned (paper)"
     config_model = RansacPcaConfig
 
+    priors: dict[str, dict[str, Any]] | None = None
+
+    def setup(self, config: Config) -> None:
+        super().setup(config)
+        # The size priors cap the growth of hidden sides (frustum_prior_cap); without a workspace none.
+        self.priors = _workspace_priors(self.ws, config) if self.ws is not None else None
+
     def fit_object(self, image: ImageContext, target: ObjectTarget) -> FitResult | None:
-        return fit_ransac_pca(target.points, image.gravity, self.settings, target.rng, floor=image.floor)
+        prior = (self.priors or {}).get(target.obj["category_id"]) if target.obj is not None else None
+        return fit_ransac_pca(target.points, image.gravity, self.settings, target.rng, floor=image.floor,
+                              prior=prior)
+
+
+def _workspace_priors(ws: Any, config: Config) -> dict[str, dict[str, Any]]:
+    """The workspace's effective size priors by category id (user > llm > builtin)."""
+    from datagen.priors import effective_priors
+
+    return {r["category_id"]: r for r in effective_priors(ws, config).to_pylist()}
 
 
 class PriorFit(CandidateGenerator):
@@ -39,12 +56,10 @@ class PriorFit(CandidateGenerator):
     priors: dict[str, dict[str, Any]]
 
     def setup(self, config: Config) -> None:
-        from datagen.priors import effective_priors
-
         super().setup(config)
         if self.ws is None:
             raise RuntimeError("prior_fit needs a workspace (its size priors)")
-        self.priors = {r["category_id"]: r for r in effective_priors(self.ws, config).to_pylist()}
+        self.priors = _workspace_priors(self.ws, config)
 
     def fit_object(self, image: ImageContext, target: ObjectTarget) -> FitResult | None:
         prior = self.priors.get(target.obj["category_id"])

@@ -33,7 +33,9 @@ in (x, z) times a vertical interval in y.
    amounts that make the projected box (clipped to the image) fill the 2D box: the summed gap of
    the four edges beyond ``frustum_tol_px``, relative to the box's size, plus ``frustum_reg`` per
    box extent of growth, minimised over a joint grid of the three growths and then per growth.
-   Growth never pushes the projection past the 2D box, so occluded objects stay conservative.
+   Growth never pushes the projection past the 2D box, so occluded objects stay conservative,
+   and with the category's size prior a grown extent stops at its longest maximum (issue 21: a
+   bed whose far side is lost, its headboard filling the 2D box's top, ran on to 3-5.7 m).
 5. A footprint side thinner than ``min_aspect`` of the other (only one face seen, no top) is grown
    away from the camera to that share (the hidden depth is unknown, a flat box is surely wrong),
    unless the 2D box bounds that side (growing it further would overshoot the box).
@@ -254,7 +256,7 @@ def _projected_extents(
 def _frustum_growth(
     Rw: np.ndarray, theta: float, lo: np.ndarray, hi: np.ndarray, y_top: float, y_bot: float,
     y_floor: float | None, box_xyxy: np.ndarray, K: np.ndarray, image_size: tuple[int, int], cfg: RansacPcaConfig,
-    grow_axes: np.ndarray | None = None,
+    grow_axes: np.ndarray | None = None, max_extent_m: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray, float, float, np.ndarray]:
     """Grow the hidden sides of a fitted box until its projection fills the 2D box.
 
@@ -264,7 +266,8 @@ def _frustum_growth(
     the least amounts (e_u, e_v, e_bottom) >= 0 that minimise the summed gap between the
     projected box (clipped to the image) and the 2D box, each edge's gap taken beyond
     ``frustum_tol_px`` and divided by the box's width or height. A joint grid over the three,
-    then coordinate refinement. Returns (lo, hi, y_bot, edge loss before - after) and an array
+    then coordinate refinement. ``max_extent_m``: no grown footprint extent passes it (the
+    category prior's). Returns (lo, hi, y_bot, edge loss before - after) and an array
     with, per footprint axis, 1 where the 2D box bounds that side (growing it to the limit would
     add edge loss), else 0.
     """
@@ -280,6 +283,8 @@ def _frustum_growth(
     if grow_axes is not None:
         sgn = sgn * np.asarray(grow_axes, dtype=np.float64)
     e_max = np.append(cfg.frustum_max_growth * ref * np.abs(sgn), 0.0)
+    if max_extent_m is not None:
+        e_max[:2] = np.minimum(e_max[:2], np.maximum(max_extent_m - size, 0.0))
     if y_floor is not None:
         e_max[2] = max(0.0, y_floor - y_bot)
     else:
@@ -339,11 +344,14 @@ def fit_ransac_pca(
     cfg: RansacPcaConfig,
     rng: np.random.Generator,
     floor: tuple[np.ndarray, float] | None = None,
+    prior: dict | None = None,
 ) -> FitResult:
     """Fit an upright box (local y = gravity) to an object's cleaned points.
 
     obj.points (N, 3) m camera frame; gravity (3,) down in the camera frame; floor optional
-    (normal_down (3,), offset m), the plane normal_down . x = offset in the camera frame.
+    (normal_down (3,), offset m), the plane normal_down . x = offset in the camera frame; prior
+    optional, the category's size prior (``longest_max`` m caps step 4's footprint growth at
+    ``frustum_prior_cap`` times it).
     Diagnostics: inlier_share (points within eps of an edge), n_visible_faces (footprint edges
     holding >= face_min_share of the edge inliers), floor_contact (1 when the bottom reaches the
     floor), grown_thin_side (1 when the hidden depth was set by min_aspect), yaw_minus_pca_deg,
@@ -440,8 +448,11 @@ def fit_ransac_pca(
     h_before = y_bot - y_top
     size0 = hi - lo
     if cfg.frustum_growth and obj.box_xyxy is not None and obj.K is not None and obj.image_size is not None:
+        cap = None
+        if prior is not None and cfg.frustum_prior_cap is not None and prior.get("longest_max"):
+            cap = float(prior["longest_max"]) * cfg.frustum_prior_cap
         lo, hi, y_bot, frustum_gain, bounded = _frustum_growth(
-            Rw, theta, lo, hi, y_top, y_bot, y_floor, obj.box_xyxy, obj.K, obj.image_size, cfg
+            Rw, theta, lo, hi, y_top, y_bot, y_floor, obj.box_xyxy, obj.K, obj.image_size, cfg, max_extent_m=cap
         )
         if y_floor is not None and y_floor - y_bot <= 1e-6:
             contact = 1.0
