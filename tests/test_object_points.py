@@ -332,10 +332,8 @@ def test_box_path_does_not_take_the_wall_seen_between_a_tables_legs() -> None:
     args = (depth.astype(np.float32), _K(w, h), box, None, None)
     obj = extract_object_points(*args, ObjectPointsConfig(), np.random.default_rng(0), gravity=g, floor=(g, 1.2))
     assert _inside(obj.points, [-0.6, 0.2, 3.0], [0.6, 1.2, 3.4], tol=0.05).mean() > 0.95
-    # Keeping the cells in front of a step (edge_far_side_only) keeps the legs whole, which wins this
-    # scene even without the hole rule; with both-sided steps the wall wins without it.
-    off = extract_object_points(*args, ObjectPointsConfig(exclude_holes=False, edge_far_side_only=False),
-                                np.random.default_rng(0), gravity=g, floor=(g, 1.2))
+    off = extract_object_points(*args, ObjectPointsConfig(exclude_holes=False), np.random.default_rng(0), gravity=g,
+                                floor=(g, 1.2))
     assert _inside(off.points, [-0.6, 0.2, 3.0], [0.6, 1.2, 3.4], tol=0.05).mean() < 0.1
 
 
@@ -501,8 +499,9 @@ def test_box_path_keeps_a_lamps_thin_pole_with_its_shade() -> None:
     wall that fills most of its box; the pole (2.5 cm, ~2.5 px) is narrower than the denoising
     window. The window median gave the pole the wall's depth and a depth step dropped the cells on
     both of its sides, so the shade lost its link to the base and the shade alone (0.3 m) was
-    chosen. The band median keeps the pole's depth, the step drops only the cells behind it: the
-    points span shade, pole and base (1.5 m). Either rule alone is not enough here."""
+    chosen. The band median (thin_min_support, on by default) keeps the pole's depth; with
+    edge_far_side_only (opt-in: it costs on the eval preset) the step drops only the cells behind
+    it and the points span shade, pole and base (1.5 m). Either rule alone is not enough here."""
     w, h, f = 160, 266, 200.0
     K = np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1.0]])
     u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
@@ -524,7 +523,7 @@ def test_box_path_keeps_a_lamps_thin_pole_with_its_shade() -> None:
         assert _inside(P, lamp_lo, lamp_hi, tol=0.05).mean() > 0.95
         return float(np.quantile(P[:, 1], 0.98) - np.quantile(P[:, 1], 0.02))
 
-    assert span(ObjectPointsConfig()) > 1.3
+    assert span(ObjectPointsConfig(edge_far_side_only=True)) > 1.3
     assert span(ObjectPointsConfig(edge_far_side_only=False, thin_min_support=0)) < 0.5  # before the fix
-    assert span(ObjectPointsConfig(edge_far_side_only=False)) < 0.5
-    assert span(ObjectPointsConfig(thin_min_support=0)) < 0.5
+    assert span(ObjectPointsConfig()) < 0.5  # the defaults: the band median alone
+    assert span(ObjectPointsConfig(edge_far_side_only=True, thin_min_support=0)) < 0.5

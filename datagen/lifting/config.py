@@ -47,10 +47,10 @@ class ObjectPointsConfig(Section):
     )
     edge_abs_m: float = Field(0.04, gt=0.0, description="box-only path: smallest depth step (m) that cuts")
     edge_far_side_only: bool = Field(
-        True, description="(issue 21) box-only path: a depth step drops only the cells behind it, so a thin near "
-        "part (a lamp's pole, a shade's rim, a chair's leg) keeps the cells at its outline and stays linked to what it "
-        "holds up; a flying pixel between two surfaces lies behind the near one and still goes; false: both sides of "
-        "a step are dropped",
+        False, description="(issue 21) box-only path: a depth step drops only the cells behind it, so a thin near "
+        "part (a lamp's pole) keeps the cells at its outline and stays linked to what it holds up; false: both "
+        "sides of a step are dropped. Off by default: on the eval preset's box-only set it cost 0.06 of ransac_pca's "
+        "median IoU (0.52 -> 0.46, seed 7), while it helped lamps on the indoor preset",
     )
     min_component_share: float = Field(
         0.02, ge=0.0, description="box-only path: smooth-depth regions smaller than this share of the box are dropped"

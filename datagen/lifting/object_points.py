@@ -10,8 +10,8 @@ Two sources:
   pixels, where depth mixes object and background, do not enter, while a thin or tiny mask keeps
   most of its pixels).
 - ``"box"`` (Objects365, V3Det: no mask): the box is segmented on a coarse pixel grid into regions
-  of smooth depth (cut at depth discontinuities: the cells behind a step are dropped, those in
-  front kept, so a lamp's pole a cell or two wide survives) after removing the support plane (the floor or
+  of smooth depth (cut at depth discontinuities; with ``edge_far_side_only`` only the cells behind
+  a step are dropped, so a lamp's pole a cell or two wide survives) after removing the support plane (the floor or
   the table the object stands on, which meets the object without a depth step); the region that
   is large and near wins, regions at a similar depth join it. Wall and floor behind the object
   therefore stay out.
