@@ -76,6 +76,10 @@ def test_categories_and_clutter_never_annotated(indoor: tuple[Path, dict]) -> No
     assert not names & {"floor lamp", "table lamp", "dining table", "coffee table"}
     assert summary["counts"]["clutter_placed"] > 0
     assert summary["counts"]["annotations"] == len(o3["annotations"]) >= 2 * N_SCENES
+    # Floor pieces are cut by the view by at most half of their projected box (the stacked lamps
+    # and monitors follow their host).
+    cut = [a["truncation"] for a in o3["annotations"] if a["category_name"] not in ("lamp", "monitor")]
+    assert max(cut) <= 0.5 + 1e-6 and any(t > 0.05 for t in cut)
 
 
 def test_camera_is_a_tilted_handheld_one(indoor: tuple[Path, dict]) -> None:

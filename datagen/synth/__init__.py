@@ -51,8 +51,9 @@ Indoor preset (``INDOOR_PRESET``, ``preset="indoor"``; :mod:`datagen.synth.rooms
   :data:`datagen.synth.furniture.INDOOR_CATEGORIES`.
 - Rooms: bedroom (p 0.45), living room (0.25), study (0.2), dining room (0.1), each drawing its
   pieces (:data:`datagen.synth.rooms.ROOM_TYPES`); beds, dressers, bookcases, desks and sofas mostly
-  against a wall, night stands beside a bed's head, chairs at a table's sides. No annotated piece
-  is cut by the view by more than half of its projected box.
+  against a wall, night stands beside a bed's head, chairs at a table's sides. No annotated floor
+  piece is cut by the view by more than half of its projected box (stacked lamps and monitors are
+  not checked).
 - Camera: handheld, 1.0-1.7 m high, roll within ±15°, pitch -5..15° (down positive), yaw ±25°,
   fx = fy = 0.78-0.92 x width (a Kinect's ~58° horizontal field of view).
 - Depth (structured light, Kinect v1-like): sigma(z) = 0.0012 + 0.0019 (z - 0.4)^2 m; range
