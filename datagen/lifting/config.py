@@ -34,6 +34,11 @@ class ObjectPointsConfig(Section):
         0.001, ge=0.0, description="(ours) denoise only when the measured depth noise (robust std of depth - "
         "window median) exceeds this share of the depth",
     )
+    thin_min_support: int = Field(
+        5, ge=0, description="(issue 21) box-only path: a pixel whose window holds at least this many pixels within "
+        "the step threshold of its own, nearer depth takes their median, not the window's (a pole narrower than the "
+        "window keeps its depth instead of the wall's); 0 = plain window median",
+    )
     # Box path: background removal.
     box_grid_px: int = Field(
         96, gt=8, le=1024, description="box-only path: the box is segmented on a grid of about this many cells per side"
@@ -42,6 +47,12 @@ class ObjectPointsConfig(Section):
         0.04, gt=0.0, description="box-only path: depth step between grid neighbours, as a share of depth, that cuts"
     )
     edge_abs_m: float = Field(0.04, gt=0.0, description="box-only path: smallest depth step (m) that cuts")
+    edge_far_side_only: bool = Field(
+        False, description="(issue 21) box-only path: a depth step drops only the cells behind it, so a thin near "
+        "part (a lamp's pole) keeps the cells at its outline and stays linked to what it holds up; false: both "
+        "sides of a step are dropped. Off by default: on the eval preset's box-only set it cost 0.06 of ransac_pca's "
+        "median IoU (0.52 -> 0.46, seed 7), while it helped lamps on the indoor preset",
+    )
     min_component_share: float = Field(
         0.02, ge=0.0, le=1.0,
         description="box-only path: smooth-depth regions smaller than this share of the box are dropped"
@@ -238,6 +249,11 @@ class RansacPcaConfig(Section):
     frustum_steps: int = Field(
         9, ge=2, le=25,
         description="(ours) grid values per grown side (joint grid of steps^3, then refinement)",
+    )
+    frustum_prior_cap: float | None = Field(
+        1.0, gt=0.0, le=100.0, description="(issue 21) a hidden footprint side grows at most until that extent "
+        "reaches the category prior's longest maximum times this (a bed whose far side is lost stops at a bed's "
+        "length instead of running on to the frustum's end); none, or no prior: only frustum_max_growth bounds it",
     )
     frustum_tol_px: float = Field(
         1.5, ge=0.0, description="(ours) gaps between projected and 2D box edges below this (px) do not count"
