@@ -40,11 +40,14 @@ TABLE_CATEGORIES = ("bed", "dresser", "night stand", "lamp", "chair", "table", "
                     "monitor", "ottoman")
 
 
-def run_seed(root: Path, seed: int, scenes: int, preset: str, gravity: str, workers: int) -> dict:
-    """Synthesize, ingest box-only, run through rotate; return the per-object rows and the report."""
+def run_seed(root: Path, seed: int, scenes: int, preset: str, gravity: str, workers: int,
+             extra: list[str] | None = None) -> dict:
+    """Synthesize, ingest box-only, run through rotate; return the per-object rows and the report.
+
+    ``extra``: config overrides (``key=value``) applied after the demo's and the gravity's."""
     scene_dir = root / f"scenes_{seed}"
     generate_scenes(scene_dir, scenes, seed, preset=preset)
-    overrides = list(DEMO_OVERRIDES) + ([ESTIMATED_GRAVITY] if gravity == "estimated" else [])
+    overrides = list(DEMO_OVERRIDES) + ([ESTIMATED_GRAVITY] if gravity == "estimated" else []) + list(extra or [])
     ws = Workspace.init(root / f"ws_{seed}", overrides)
     ingest_omni3d(ws, scene_dir / "omni3d.json", scene_dir, depth_dir=scene_dir / "depth", no_masks=True)
     order = pipeline_order(ws.config())
@@ -107,6 +110,8 @@ def main() -> None:
     ap.add_argument("--gravity", choices=("estimated", "dataset"), default="estimated")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", type=Path, default=None, help="keep the scenes and workspaces here")
+    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                    help="config override for the workspaces, e.g. candidates.points.thin_min_support=0")
     ap.add_argument("--json", type=Path, default=None, help="write the figures and per-object rows here")
     args = ap.parse_args()
     root = args.out or Path(tempfile.mkdtemp(prefix="bench_indoor_"))
@@ -114,7 +119,8 @@ def main() -> None:
     all_rows: list[dict] = []
     per_seed = {}
     for seed in args.seeds:
-        res = run_seed(root / str(seed), seed, args.scenes, args.preset, args.gravity, args.workers)
+        res = run_seed(root / str(seed), seed, args.scenes, args.preset, args.gravity, args.workers,
+                      args.overrides)
         all_rows += res["rows"]
         per_seed[seed] = summarize(res["rows"])
         s = per_seed[seed]
