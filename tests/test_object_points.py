@@ -499,9 +499,10 @@ def test_box_path_keeps_a_lamps_thin_pole_with_its_shade() -> None:
     wall that fills most of its box; the pole (2.5 cm, ~2.5 px) is narrower than the denoising
     window. The window median gave the pole the wall's depth and a depth step dropped the cells on
     both of its sides, so the shade lost its link to the base and the shade alone (0.3 m) was
-    chosen. The band median (thin_min_support, on by default) keeps the pole's depth; with
-    edge_far_side_only (opt-in: it costs on the eval preset) the step drops only the cells behind
-    it and the points span shade, pole and base (1.5 m). Either rule alone is not enough here."""
+    chosen. The band median (thin_min_support) keeps the pole's depth; with edge_far_side_only
+    the step drops only the cells behind it and the points span shade, pole and base (1.5 m).
+    Either rule alone is not enough here, so both are opt-in (each cost on the eval preset's
+    box-only set, see docs/indoor.md) and the defaults give the shade alone."""
     w, h, f = 160, 266, 200.0
     K = np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1.0]])
     u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
@@ -523,7 +524,7 @@ def test_box_path_keeps_a_lamps_thin_pole_with_its_shade() -> None:
         assert _inside(P, lamp_lo, lamp_hi, tol=0.05).mean() > 0.95
         return float(np.quantile(P[:, 1], 0.98) - np.quantile(P[:, 1], 0.02))
 
-    assert span(ObjectPointsConfig(edge_far_side_only=True)) > 1.3
-    assert span(ObjectPointsConfig(edge_far_side_only=False, thin_min_support=0)) < 0.5  # before the fix
-    assert span(ObjectPointsConfig()) < 0.5  # the defaults: the band median alone
-    assert span(ObjectPointsConfig(edge_far_side_only=True, thin_min_support=0)) < 0.5
+    assert span(ObjectPointsConfig(edge_far_side_only=True, thin_min_support=5)) > 1.3  # the opt-in pair
+    assert span(ObjectPointsConfig()) < 0.5  # the defaults: neither rule
+    assert span(ObjectPointsConfig(thin_min_support=5)) < 0.5  # the band median alone
+    assert span(ObjectPointsConfig(edge_far_side_only=True)) < 0.5  # the far-side rule alone

@@ -134,3 +134,12 @@ def test_best_of_the_cpu_generators_beats_each_of_them(evals):
             single = _row(ev, g)
             assert best["median_iou"] > single["median_iou"] and best["acc25"] >= single["acc25"], (g, best, single)
         assert ev["best_of_five"]["rotated"] == best  # three real generators: the cap keeps them all
+
+
+def test_box_only_best_of_not_below_issue_21s_start(evals):
+    """Issue 21: the existing eval sets may not get worse. On this session's box-only set the
+    refined best-of median was 0.628 before issue 21's lifting changes; with the band median on by
+    default (candidates.points.thin_min_support=5) it fell to 0.620 (lamps and the median object
+    lost), with it off (the default now) it is 0.633."""
+    best = evals["box_only"]["best_of"]["rotated"]
+    assert best["median_iou"] >= 0.625 and best["acc25"] >= 0.85, best
