@@ -39,8 +39,9 @@ class ObjectPointsConfig(Section):
         "the step threshold of its own, nearer depth takes their median, not the window's (a pole narrower than the "
         "window keeps its depth instead of the wall's); 0 = plain window median. Off by default: with the default "
         "edge rule (both sides of a step dropped) it does not keep a pole, it only moves silhouette and pole pixels "
-        "nearer, and on the eval preset's box-only set it cost best-of 0.66 -> 0.65 median IoU and lamps 0.57 -> "
-        "0.51 (3 seeds x 12 scenes); use it with edge_far_side_only (the pair keeps a pole under its shade)",
+        "nearer, and on the eval preset's box-only set (3 seeds x 12 scenes) it cost best-of 0.661 -> 0.653 median "
+        "IoU and lamps 0.56 -> 0.50 (ransac_pca gained 0.545 -> 0.563); use it with edge_far_side_only (the pair "
+        "keeps a pole under its shade)",
     )
     # Box path: background removal.
     box_grid_px: int = Field(
