@@ -106,13 +106,16 @@ class Backend:
         settings = settings if settings is not None else cls.config_model()
         for key in cls.checkpoint_keys:
             value = getattr(settings, key, "") or ""
-            path = Path(value)
-            if value and not path.is_absolute() and root is not None:
-                path = Path(root) / path
+            path = resolve_local_path(value, root)
             if not value or not path.exists():
                 return BackendStatus(BackendState.needs_checkpoint,
                                      f"{cls.section_key()}.{key} = {str(path) if value else '(unset)'}")
         return BackendStatus(BackendState.ready)
+
+    def local_path(self, key: str) -> Path:
+        """The local path its setting ``key`` names: as given when absolute or without a workspace, else
+        under the workspace root (the same resolution as :meth:`status`)."""
+        return resolve_local_path(getattr(self.settings, key), self.ws.root if self.ws is not None else None)
 
     def require_ready(self) -> None:
         """Raise a clear error when this backend cannot run here (``setup`` calls it first)."""
@@ -127,6 +130,21 @@ class Backend:
     def setup(self, config: Config) -> None:
         """Once per worker, before the first call: check readiness, load the model."""
         self.require_ready()
+
+
+def resolve_local_path(value: str | Path, root: Path | None) -> Path:
+    """A configured local path (checkpoint, code checkout): relative ones are under ``root``, the workspace."""
+    path = Path(value)
+    return path if path.is_absolute() or root is None else Path(root) / path
+
+
+def torch_device(setting: str) -> str:
+    """The torch device of a ``device`` setting: ``auto`` is cuda when torch sees a GPU, else cpu."""
+    if setting != "auto":
+        return setting
+    import torch
+
+    return "cuda" if torch.cuda.is_available() else "cpu"
 
 
 def gpu_resources(settings: BaseModel | None, gpus: float = 1.0, cpus: float = 1.0) -> Resources:

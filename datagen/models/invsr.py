@@ -129,10 +129,6 @@ class InvSRSuperRes(SuperResBackend):
     def resources_for(cls, settings=None) -> Resources:
         return gpu_resources(settings)
 
-    def _path(self, key: str) -> Path:
-        p = Path(getattr(self.settings, key))
-        return p if p.is_absolute() or self.ws is None else self.ws.root / p
-
     def setup(self, config: Config) -> None:
         super().setup(config)  # names the missing package or local path
         import torch
@@ -145,7 +141,7 @@ class InvSRSuperRes(SuperResBackend):
         if not hasattr(diffusers, "StableDiffusionInvEnhancePipeline"):
             raise RuntimeError(f"superres backend 'invsr': the installed diffusers ({diffusers.__file__}) is not "
                                f"InvSR's fork ({INSTALL_HINT})")
-        code_dir = self._path("code_dir")
+        code_dir = self.local_path("code_dir")
         if not (code_dir / "sampler_invsr.py").exists() or not (code_dir / CONFIG_FILE).exists():
             raise RuntimeError(f"superres.invsr.code_dir = {code_dir}: not a checkout of the InvSR repository "
                                f"(no sampler_invsr.py or {CONFIG_FILE})")
@@ -153,7 +149,7 @@ class InvSRSuperRes(SuperResBackend):
             sys.path.insert(0, str(code_dir))  # their modules (sampler_invsr, utils, datapipe) are top-level
         from sampler_invsr import InvSamplerSR
 
-        cfg = invsr_configs(code_dir, self._path("sd_turbo"), self._path("noise_predictor"), s)
+        cfg = invsr_configs(code_dir, self.local_path("sd_turbo"), self.local_path("noise_predictor"), s)
         with _offline():
             self.sampler = InvSamplerSR(cfg)
         self.sf = int(cfg.basesr.sf)

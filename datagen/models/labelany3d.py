@@ -28,7 +28,6 @@ Per object with a mask:
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Any
 
 import cv2
@@ -129,10 +128,7 @@ class LabelAny3dGenerator(CandidateGenerator):
         super().setup(config)
         from trellis.pipelines import TrellisImageTo3DPipeline
 
-        path = Path(self.settings.trellis_model)
-        if self.ws is not None and not path.is_absolute():
-            path = self.ws.root / path
-        pipe = TrellisImageTo3DPipeline.from_pretrained(str(path))
+        pipe = TrellisImageTo3DPipeline.from_pretrained(str(self.local_path("trellis_model")))
         if self.settings.device.startswith("cuda"):
             pipe.cuda()
         self.model = pipe

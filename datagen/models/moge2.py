@@ -28,7 +28,7 @@ from pydantic import Field
 
 from datagen.config import Config, Section
 from datagen.engine.contract import Resources
-from datagen.models.base import DepthBackend, DepthOutput, ImageInput, gpu_resources
+from datagen.models.base import DepthBackend, DepthOutput, ImageInput, gpu_resources, torch_device
 
 
 class MoGe2Settings(Section):
@@ -123,17 +123,12 @@ class MoGe2Depth(DepthBackend):
     def resources_for(cls, settings=None) -> Resources:
         return gpu_resources(settings)
 
-    def checkpoint_path(self) -> Path:
-        p = Path(self.settings.checkpoint)  # type: ignore[attr-defined]
-        return p if p.is_absolute() or self.ws is None else self.ws.root / p
-
     def setup(self, config: Config) -> None:
         super().setup(config)  # checks the package and the checkpoint, names what is missing
-        import torch
 
         s: MoGe2Settings = self.settings  # type: ignore[assignment]
-        self.device = ("cuda" if torch.cuda.is_available() else "cpu") if s.device == "auto" else s.device
-        self.model = load_moge2(self.checkpoint_path(), self.device)
+        self.device = torch_device(s.device)
+        self.model = load_moge2(self.local_path("checkpoint"), self.device)
         on_gpu = self.device.startswith("cuda")
         self.fp16 = s.precision == "fp16" or (s.precision == "auto" and on_gpu)
 

@@ -29,7 +29,7 @@ from pydantic import Field
 from datagen.config import Config, Section
 from datagen.engine.contract import Resources
 from datagen.geometry.gravity import gravity_from_roll_pitch
-from datagen.models.base import GravityBackend, GravityOutput, ImageInput, gpu_resources
+from datagen.models.base import GravityBackend, GravityOutput, ImageInput, gpu_resources, torch_device
 
 
 class PerspectiveFieldsSettings(Section):
@@ -116,7 +116,7 @@ class PerspectiveFieldsGravity(GravityBackend):
             known = [k for k, v in pf.model_zoo.items() if v.get("param")]
             raise ValueError(f"[geometry.perspectivefields] version {s.version!r}: not a ParamNet version "
                              f"(roll / pitch); known: {known}")
-        path = s.checkpoint if self.ws is None else str(self.ws.root / s.checkpoint)
+        path = str(self.local_path("checkpoint"))
         with _local_weights(path):
             model = pf.PerspectiveFields(s.version)
         state = torch.load(path, map_location="cpu", weights_only=False)
@@ -124,7 +124,7 @@ class PerspectiveFieldsGravity(GravityBackend):
         missing, _ = model.load_state_dict(state, strict=False)
         if any(k.startswith("param_net") for k in missing):
             raise ValueError(f"{path}: no ParamNet weights for {s.version!r} ({len(missing)} missing)")
-        self.device = ("cuda" if torch.cuda.is_available() else "cpu") if s.device == "auto" else s.device
+        self.device = torch_device(s.device)
         self.model = model.eval().to(self.device)
 
     def forward(self, inputs: list[dict[str, Any]]) -> list[dict[str, Any]]:

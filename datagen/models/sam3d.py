@@ -100,10 +100,7 @@ class Sam3dGenerator(CandidateGenerator):
         super().setup(config)
         from sam3d.loaders import ObjectsInference  # the vendored SAM 3D Objects pipeline
 
-        path = self.settings.pipeline_config
-        if self.ws is not None and not path.startswith("/"):
-            path = str(self.ws.root / path)
-        self.model = ObjectsInference(path, compile=self.settings.compile)
+        self.model = ObjectsInference(str(self.local_path("pipeline_config")), compile=self.settings.compile)
 
     def fit_image(self, image: ImageContext, objects: list[ObjectTarget]) -> list[FitResult | None]:
         if self.model is None:

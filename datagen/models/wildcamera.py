@@ -26,7 +26,7 @@ from pydantic import Field
 from datagen.config import Config, Section
 from datagen.engine.contract import Resources
 from datagen.geometry.camera import scale_intrinsics
-from datagen.models.base import ImageInput, IntrinsicsBackend, IntrinsicsOutput, gpu_resources
+from datagen.models.base import ImageInput, IntrinsicsBackend, IntrinsicsOutput, gpu_resources, torch_device
 
 INPUT_WH = (640, 480)
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
@@ -111,8 +111,8 @@ class WildCameraIntrinsics(IntrinsicsBackend):
         from WildCamera.newcrfs.newcrf_incidencefield import NEWCRFIF
 
         s: WildCameraSettings = self.settings  # type: ignore[assignment]
-        path = s.checkpoint if self.ws is None else str(self.ws.root / s.checkpoint)
-        self.device = ("cuda" if torch.cuda.is_available() else "cpu") if s.device == "auto" else s.device
+        path = str(self.local_path("checkpoint"))
+        self.device = torch_device(s.device)
         model = NEWCRFIF(version="large07", pretrained=None)
         model.load_state_dict(torch.load(path, map_location="cpu", weights_only=True), strict=True)
         self.model = model.eval().to(self.device)
