@@ -13,6 +13,9 @@ from datagen.config import SECTIONS, render_toml
 from datagen.priors import (
     BUILTIN_PRIORS_PATH,
     CACHE_FILE,
+    OMNI3D_CATEGORIES,
+    OMNI3D_EVAL_CATEGORIES,
+    OMNI3D_IGNORE_LABELS,
     PriorsFileError,
     builtin_prior_rows,
     effective_priors,
@@ -272,12 +275,7 @@ def test_builtin_priors_cover_the_synthetic_demo():
     assert rows["couch"].longest_max == rows["sofa"].longest_max  # synonyms share the entry
 
 
-# Omni3D's 50 evaluated categories (facebookresearch/omni3d, cubercnn/data/builtin.py) and the COCO 80.
-OMNI3D_EVAL = ("chair|table|cabinet|car|lamp|books|sofa|pedestrian|picture|window|pillow|truck|door|blinds|"
-               "sink|shelves|television|shoes|cup|bottle|bookcase|laptop|desk|cereal box|floor mat|"
-               "traffic cone|mirror|barrier|counter|camera|bicycle|toilet|bus|bed|refrigerator|trailer|box|"
-               "oven|clothes|van|towel|motorcycle|night stand|stove|machine|stationery|bathtub|cyclist|"
-               "curtain|bin")
+# The COCO 80 (Omni3D's lists are in datagen/priors/omni3d.py, with their sources).
 COCO80 = ("person|bicycle|car|motorcycle|airplane|bus|train|truck|boat|traffic light|fire hydrant|stop sign|"
           "parking meter|bench|bird|cat|dog|horse|sheep|cow|elephant|bear|zebra|giraffe|backpack|umbrella|handbag|"
           "tie|suitcase|frisbee|skis|snowboard|sports ball|kite|baseball bat|baseball glove|skateboard|surfboard|"
@@ -293,19 +291,74 @@ def _names(spec: str) -> list[str]:
 
 def test_builtin_priors_cover_omni3d_and_coco_with_their_basis():
     rows = {r.category_id: r for r in builtin_prior_rows()}
-    omni, coco = _names(OMNI3D_EVAL), _names(COCO80)
+    omni, coco = OMNI3D_EVAL_CATEGORIES, _names(COCO80)
     assert len(set(omni)) == 50 and len(set(coco)) == 80
-    missing = [n for n in (*omni, "dresser", "dresser mirror", "ottoman", *coco) if n not in rows]
+    missing = [n for n in (*omni, "dresser mirror", "ottoman", *coco) if n not in rows]
     assert not missing, missing
     # Every entry beyond the synthetic demo's states where its numbers come from.
     records = json.loads(BUILTIN_PRIORS_PATH.read_text())["priors"]
     demo = {s.name for s in (*CATEGORIES, *STREET_CATEGORIES)} | {"tv", "laptop", "book", "person", "potted plant"}
     for rec in records:
         if rec["category"] not in demo:
-            assert re.match(r"\[(omni3d|coco)(, coco)?\] \S", rec.get("note", "")), rec["category"]
+            assert re.match(r"\[(omni3d|sunrgbd|coco)(, coco)?\] \S", rec.get("note", "")), rec["category"]
     # The furniture of real bedrooms: a bed with its headboard, a dresser with a mirror on top.
     assert rows["night stand"].longest_max <= 1.0 and rows["nightstand"].longest_max == rows["night stand"].longest_max
     assert rows["dresser"].middle_max >= 2.0 and rows["dresser"].shortest_max <= 0.7
+
+
+# One typical real object per Omni3D category beyond the 50 evaluated ones (sorted axes, m; the
+# examples of each entry's note), and a tram for the synonym it resolves through (train).
+OMNI3D_TYPICAL = {
+    "board": (0.02, 0.9, 1.2), "kitchen pan": (0.05, 0.28, 0.48), "plates": (0.025, 0.27, 0.27),
+    "faucet": (0.06, 0.22, 0.4), "tissues": (0.09, 0.12, 0.24), "printer": (0.15, 0.3, 0.42),
+    "podium": (0.5, 0.65, 1.2), "cart": (0.55, 0.95, 1.0), "projector": (0.1, 0.23, 0.3),
+    "electronics": (0.04, 0.15, 0.22), "computer": (0.2, 0.42, 0.45), "air conditioner": (0.22, 0.3, 0.9),
+    "drawers": (0.4, 0.5, 0.6), "coffee maker": (0.22, 0.25, 0.35), "bag": (0.12, 0.3, 0.4),
+    "tray": (0.03, 0.3, 0.45), "blanket": (0.05, 2.2, 2.3), "rack": (0.4, 0.4, 1.8), "phone": (0.08, 0.18, 0.22),
+    "fire extinguisher": (0.16, 0.25, 0.55), "toys": (0.05, 0.06, 0.12), "ladder": (0.5, 0.8, 1.3),
+    "fan": (0.35, 0.45, 1.3), "glass": (0.08, 0.08, 0.12), "toilet paper": (0.1, 0.12, 0.12),
+    "closet": (0.6, 1.2, 2.0), "fume hood": (0.85, 1.5, 2.4), "utensils": (0.01, 0.08, 0.32),
+    "soundsystem": (0.15, 0.2, 0.25), "fire place": (0.4, 1.2, 1.5), "fireplace": (0.4, 1.2, 1.5),
+    "shower curtain": (0.05, 1.8, 1.8), "tram": (2.6, 3.4, 30.0),
+}
+
+
+def test_every_omni3d_category_resolves_to_a_plausible_builtin_prior(tmp_path):
+    """All 98 Omni3D names, ingested from an Omni3D-format file, get a builtin prior through the
+    lookup `sizes` and `prior_fit` use (effective_priors by category_id); only the ignore label has none."""
+    from datagen.ingest import ingest_omni3d
+    from tests.ingest_fixtures import omni3d_dict, write_images, write_json
+
+    assert len(OMNI3D_CATEGORIES) == len(set(OMNI3D_CATEGORIES)) == 98
+    assert set(OMNI3D_EVAL_CATEGORIES) < set(OMNI3D_CATEGORIES) and set(OMNI3D_IGNORE_LABELS) < set(OMNI3D_CATEGORIES)
+    images = [(1, "scene/a.png", 64, 48)]
+    data = omni3d_dict(images)
+    data["categories"] = [{"id": i, "name": n} for i, n in enumerate(OMNI3D_CATEGORIES)]
+    ws = Workspace.init(tmp_path / "ws")
+    ingest_omni3d(ws, write_json(tmp_path / "omni3d.json", data), write_images(tmp_path / "images", images))
+    ids = {r["source_name"]: r["category_id"] for r in ws.read("category_sources").to_pylist()}
+    assert sorted(ids) == sorted(OMNI3D_CATEGORIES)
+    eff = {r["category_id"]: r for r in effective_priors(ws, ws.config()).to_pylist()}
+    missing = [n for n in OMNI3D_CATEGORIES if ids[n] not in eff and n not in OMNI3D_IGNORE_LABELS]
+    assert not missing, missing
+    assert all(ids[n] not in eff for n in OMNI3D_IGNORE_LABELS)
+    for name in set(OMNI3D_CATEGORIES) - set(OMNI3D_IGNORE_LABELS):
+        p = eff[ids[name]]
+        assert p["origin"] == "builtin", name
+        lo = [p[f"{a}_min"] for a in ("shortest", "middle", "longest")]
+        hi = [p[f"{a}_max"] for a in ("shortest", "middle", "longest")]
+        assert all(a < b for a, b in zip(lo, hi, strict=True)), (name, lo, hi)
+        assert lo == sorted(lo) and hi == sorted(hi), (name, lo, hi)
+        # Indoor things and road users: from a few millimetres (a sheet's thickness) to a train.
+        assert 0.002 <= lo[0] and hi[2] <= 400.0 and 1.0 < p["max_depth_width_ratio"] <= 50.0, name
+    for name, dims in OMNI3D_TYPICAL.items():
+        p = eff[ids[name]]
+        for a, x in zip(("shortest", "middle", "longest"), dims, strict=True):
+            assert p[f"{a}_min"] <= x <= p[f"{a}_max"], (name, a, x)
+    # Each name or synonym belongs to one entry, so none resolves to another entry's sizes by accident.
+    records = json.loads(BUILTIN_PRIORS_PATH.read_text())["priors"]
+    keys = [k for rec in records for k in (rec["category"], *rec["synonyms"])]
+    assert len(keys) == len(set(keys))
 
 
 def test_builtin_priors_cover_the_indoor_preset():

@@ -6,6 +6,7 @@ Library API (the CLI's ``datagen priors ...`` commands call these):
 - ``import_priors(ws, path, origin="user")`` / ``export_priors(ws, path)`` (CSV or JSON)
 - ``load_builtin_priors(ws)``: copy the packaged builtin priors into the table
 - ``effective_priors(ws, config)``: one prior per category, user > llm > builtin
+- ``OMNI3D_CATEGORIES``: Omni3D's 98 category names (the builtin file covers all but ``dontcare``)
 
 Config sections ``[priors]``, ``[llm]`` and ``[vlm]`` are registered on import.
 """
@@ -20,6 +21,7 @@ from datagen.priors.estimate import (
     prior_request,
     vocabulary,
 )
+from datagen.priors.omni3d import OMNI3D_CATEGORIES, OMNI3D_EVAL_CATEGORIES, OMNI3D_IGNORE_LABELS
 from datagen.priors.table import (
     BUILTIN_PRIORS_PATH,
     PriorsFileError,
@@ -42,6 +44,9 @@ __all__ = [
     "USER_PROMPT",
     "Category",
     "LLMSection",
+    "OMNI3D_CATEGORIES",
+    "OMNI3D_EVAL_CATEGORIES",
+    "OMNI3D_IGNORE_LABELS",
     "PriorsConfig",
     "PriorsFileError",
     "PriorsReport",
