@@ -42,8 +42,12 @@ $(STAMP): pyproject.toml
 demo: setup
 	$(BIN)/datagen demo .demo-workspace
 
+# The suite runs on every core (pytest-xdist), one test file per worker at a time so module fixtures
+# are built once; PYTEST_ARGS="" runs it in one process.
+PYTEST_ARGS ?= -n auto --maxprocesses 4 --dist loadfile
+
 test: setup
-	$(BIN)/python -m pytest tests
+	$(BIN)/python -m pytest tests $(PYTEST_ARGS)
 
 lint: setup
 	$(BIN)/ruff check .
