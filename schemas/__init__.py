@@ -25,6 +25,14 @@ from schemas.core import (
     check_source_name,
 )
 from schemas.geometry import GeometryRow
+from schemas.human import (
+    AssignmentRow,
+    BatchReviewRow,
+    HumanSelectionRow,
+    JudgementRow,
+    TaskBatchRow,
+    TaskRow,
+)
 from schemas.loads import BackendLoadRow
 from schemas.priors import PriorOrigin, SizeClass, SizePriorRow  # noqa: F401
 from schemas.sampling import SplitCategoryRow  # noqa: F401
@@ -32,7 +40,13 @@ from schemas.selection import Quality, SelectionMethod, SelectionRow, SplitRow
 from schemas.superres import SuperResRow
 
 __all__ = [
+    "AssignmentRow",
+    "BatchReviewRow",
+    "HumanSelectionRow",
+    "JudgementRow",
     "Quality",
+    "TaskBatchRow",
+    "TaskRow",
     "SelectionMethod",
     "SelectionRow",
     "SplitRow",
