@@ -39,6 +39,9 @@ app.add_typer(backends_app, name="backends")
 candidates_app = typer.Typer(help="Candidates computed elsewhere (a model run as its own job): import them.",
                              no_args_is_help=True)
 app.add_typer(candidates_app, name="candidates")
+tasks_app = typer.Typer(help="Annotator tasks (the human branch): build batches and screening, ingest judgements.",
+                        no_args_is_help=True)
+app.add_typer(tasks_app, name="tasks")
 
 # Not cut to 80 columns when piped (datagen.console); tables and --json go to stdout, the rest to stderr.
 console = make_console()
@@ -935,6 +938,115 @@ def stats(
     if html_file:
         write_html(st, html_file, ws=ws)
         console.print(f"wrote {html_file}")
+
+
+# -- human branch: tasks ---------------------------------------------------------------------------
+def _splits_arg(value: str) -> list[str]:
+    return [s.strip() for s in value.split(",") if s.strip()]
+
+
+@tasks_app.command("build")
+def tasks_build(
+    out: Annotated[Path, typer.Option("--out", help="the tasks DIR (what the web app serves)")],
+    images_from: Annotated[str, typer.Option("--images-from", help="splits, comma-separated: val,test or "
+                                                                   "human_pool")] = "val,test",
+    batch_size: Annotated[int | None, typer.Option("--batch-size", help="regular tasks per batch (default "
+                                                                        "tasks.batch_size, 50)")] = None,
+    gold: Annotated[int | None, typer.Option("--gold", help="gold tasks per batch (default tasks.gold, 5)")] = None,
+    seed: Annotated[int | None, typer.Option("--seed", help="seed of letters, batching, gold (default tasks.seed)")]
+    = None,
+    workspace: WorkspaceOpt = None,
+    set_: SetOpt = None,
+    executor: ExecutorOpt = None,
+    workers: WorkersOpt = None,
+    as_json: JsonOpt = False,
+    wait: WaitOpt = False,
+) -> None:
+    """Write annotator batches for the annotations of the given splits: PNGs and one manifest per batch into
+    DIR (no gold flag, generator or answer), the answer side into the workspace's tasks / task_batches.
+
+    First runs the stages it reads (through cap, select and sample) where they are missing or stale.
+    An annotation that already has a task gets no second one.
+
+    Example: datagen tasks build -w ws --out tasks/ --images-from val,test --batch-size 50 --gold 5
+    """
+    from datagen.human.build import TaskBuildError, build_tasks
+
+    ws = _open(workspace)
+    config = _config(ws, set_)
+    with _locked(ws, wait):
+        _ensure(ws, "tasks build", ["cap", "select", "sample"], set_, executor, workers)
+        try:
+            rep = build_tasks(ws, out, _splits_arg(images_from), config, batch_size=batch_size, gold=gold,
+                              seed=seed)
+        except TaskBuildError as e:
+            _fail(str(e))
+    if as_json:
+        print(json.dumps({"out": str(rep.out), "batches": rep.batches, "tasks": rep.n_regular, "gold": rep.n_gold,
+                          "skipped_existing": rep.skipped_existing, "files": rep.files}))
+    else:
+        for line in rep.lines():
+            console.print(line, markup=False, highlight=False)
+
+
+@tasks_app.command("build-screening")
+def tasks_build_screening(
+    out: Annotated[Path, typer.Option("--out", help="the tasks DIR (the same one `tasks build` writes)")],
+    from_: Annotated[list[Path] | None, typer.Option("--from", help="workspaces with ground truth to take the "
+                                                                    "tasks from (repeatable; default this one)")]
+    = None,
+    batches: Annotated[int, typer.Option("--batches", help="screening batches to write")] = 1,
+    seed: Annotated[int | None, typer.Option("--seed", help="default tasks.seed")] = None,
+    workspace: WorkspaceOpt = None,
+    set_: SetOpt = None,
+    as_json: JsonOpt = False,
+    wait: WaitOpt = False,
+) -> None:
+    """Write screening batches (3 known-bad + 7 known-best tasks each) from workspaces with ground truth.
+
+    Example: datagen tasks build-screening -w ws --out tasks/ --from gt_ws --batches 2
+    """
+    from datagen.human.build import TaskBuildError, build_screening
+
+    ws = _open(workspace)
+    config = _config(ws, set_)
+    with _locked(ws, wait):
+        try:
+            rep = build_screening(ws, out, from_ or [], config, n_batches=batches, seed=seed)
+        except (TaskBuildError, WorkspaceError) as e:
+            _fail(str(e))
+    if as_json:
+        print(json.dumps({"out": str(rep.out), "batches": rep.batches, "known_bad": rep.n_bad,
+                          "known_best": rep.n_best}))
+    else:
+        for line in rep.lines():
+            console.print(line, markup=False, highlight=False)
+
+
+@tasks_app.command("ingest")
+def tasks_ingest(
+    files: Annotated[list[Path] | None, typer.Argument(help="JSONL judgement files (a study run in another "
+                                                            "tool); none: the web app's judgements only")] = None,
+    workspace: WorkspaceOpt = None,
+    set_: SetOpt = None,
+    wait: WaitOpt = False,
+) -> None:
+    """Ingest judgements: apply the gold rule (>= 2 of 5 gold failures discards a batch) and the screening
+    rule, turn accepted judgements into human selections (stage tasks_ingest, recorded; select, sample and
+    export downstream go stale).
+
+    Example: datagen tasks ingest -w ws study/judgements.jsonl
+    """
+    from datagen.human.ingest import read_judgement_files
+
+    ws = _open(workspace)
+    config = _config(ws, set_)
+    with _locked(ws, wait):
+        if files:
+            rep = read_judgement_files(ws, files, config["tasks"].gold_fail_limit)
+            for line in rep.lines():
+                err_console.print(line, markup=False, highlight=False)
+        _run(ws, ["tasks_ingest"], set_, ["tasks_ingest"], None, None, None, progress=False)
 
 
 # -- rendering ------------------------------------------------------------------------------------

@@ -75,8 +75,8 @@ class TaskCandidate(BaseModel):
         None, description="the final_candidates row shown; null for a perturbed gold box or a screening "
         "task from another workspace")
     generator: str | None = Field(None, description="generator of the candidate; 'perturbed' for a gold box")
-    origin: str = Field("candidate", description="candidate | rejected (the rules rejected it) | perturbed "
-                        "(a GT or selected box moved until clearly wrong)")
+    origin: str = Field("candidate", description="candidate | gt (the ground-truth box: a screening task's "
+                        "known best) | perturbed (a GT or selected box moved until clearly wrong)")
     perturbation: str | None = Field(None, description="how a perturbed box was moved, e.g. 'yaw+60deg'")
     iou3d_gt: float | None = Field(None, description="3D IoU with the ground-truth box, when there is one")
     crop_png: str = Field(description="DIR-relative path of the crop of its 2D projection")

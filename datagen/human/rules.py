@@ -259,7 +259,10 @@ class HumanState:
 
     @classmethod
     def from_rows(cls, tasks: Iterable[Any], batches: Iterable[Any], assignments: Iterable[Any] = (),
-                  judgements: Iterable[Any] = (), gold_fail_limit: int = GOLD_FAIL_LIMIT) -> HumanState:
+                  judgements: Iterable[Any] = (), gold_fail_limit: int = GOLD_FAIL_LIMIT,
+                  errors: list[tuple[Any, str]] | None = None) -> HumanState:
+        """``errors``: when given, a judgement the rules refuse (RuleError) is appended there as
+        (row, message) and left out; otherwise the RuleError is raised."""
         s = cls(gold_fail_limit=gold_fail_limit)
         for b in batches:
             s.batches[_f(b, "batch_id")] = b
@@ -268,7 +271,12 @@ class HumanState:
             s._by_batch.setdefault(_f(t, "batch_id"), {})[_f(t, "task_id")] = t
         s.assignments = latest_assignments(assignments)
         for j in first_judgements(judgements):
-            s.add_judgement(j)
+            try:
+                s.add_judgement(j)
+            except RuleError as e:
+                if errors is None:
+                    raise
+                errors.append((j, str(e)))
         return s
 
     # -- updates ----------------------------------------------------------------------------------
