@@ -31,7 +31,7 @@ from schemas import (  # noqa: E402
     ImageRow,
     ImageSourceRow,
     RotatedCandidateRow,
-    SelectionRow,
+    SelectionPolicyRow,
     columns_to_table,
 )
 
@@ -105,7 +105,8 @@ def build(ws: Workspace, n_images: int, per_image: int, seed: int = 0) -> None:
                 "n_points": rng.integers(50, 5000, m), "occlusion_ratio": rng.uniform(0, 0.3, m),
                 "loss": rng.uniform(0, 1, m), "method": pa.array(["optimised"] * m), "iou2d": rng.uniform(0.4, 1, m),
                 "diagnostics": pa.array([[]] * m, pa.map_(pa.string(), pa.float64()))}))
-        ws.write_part("selections", f"select-bench{start // CHUNK}.parquet", columns_to_table(SelectionRow, {
+        ws.write_part("selections_policy", f"select-bench{start // CHUNK}.parquet", columns_to_table(
+            SelectionPolicyRow, {
             "annotation_id": a_ids, "candidate_id": cand_ids, "method": pa.array(["policy"] * m),
             "quality": pa.nulls(m, pa.string()), "reasons": pa.array([[]] * m, pa.list_(pa.string()))}))
 

@@ -1,4 +1,4 @@
-"""The policy selection of one candidate per annotation (stage `select`; `selections`, method policy).
+"""The policy selection of one candidate per annotation (stage `select`; table `selections_policy`, method policy).
 
 Among candidates that survived every filter (no failed ``filter_results`` row), excluding the
 evaluation-only generators: the first generator in ``generator_priority``, then the lowest
@@ -20,6 +20,7 @@ from datagen.models.registry import GeneratorNames, evaluation_only_generators
 from datagen.sqltext import sql_list
 from datagen.store import Workspace
 
+POLICY_TABLE = "selections_policy"
 DEFAULT_PRIORITY = ["ransac_pca", "prior_fit", "sam3d", "mesh_complete", "labelany3d", "3dmood", "detany3d"]
 
 
@@ -93,16 +94,16 @@ ORDER BY o.annotation_id
 
 
 def run_select(ws: Workspace, config: Config) -> TableOutcome:
-    """The `select` stage's work: write ``selections`` part select-table.parquet, return counts."""
+    """The `select` stage's work: write ``selections_policy`` part select-table.parquet, return counts."""
     cfg: SelectConfig = config["select"]  # type: ignore[assignment]
     con = ws.connect()
     try:
-        ws.write_part_from_query("selections", "select-table.parquet", select_sql(cfg), con)
+        ws.write_part_from_query(POLICY_TABLE, "select-table.parquet", select_sql(cfg), con)
         n, chosen = con.execute(
-            "SELECT count(*), count(candidate_id) FROM selections WHERE method = 'policy'").fetchall()[0]
+            f"SELECT count(*), count(candidate_id) FROM {POLICY_TABLE}").fetchall()[0]
         by_gen = con.execute(
-            "SELECT c.generator, count(*) FROM selections s JOIN final_candidates c USING (candidate_id) "
-            "WHERE s.method = 'policy' GROUP BY 1 ORDER BY 2 DESC").fetchall()
+            f"SELECT c.generator, count(*) FROM {POLICY_TABLE} s JOIN final_candidates c USING (candidate_id) "
+            "GROUP BY 1 ORDER BY 2 DESC").fetchall()
     finally:
         con.close()
     lines = [f"{chosen} of {n} annotations have a selected box ("

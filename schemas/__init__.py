@@ -28,13 +28,29 @@ from schemas.geometry import GeometryRow
 from schemas.loads import BackendLoadRow
 from schemas.priors import PriorOrigin, SizeClass, SizePriorRow  # noqa: F401
 from schemas.sampling import SplitCategoryRow  # noqa: F401
-from schemas.selection import Quality, SelectionMethod, SelectionRow, SplitRow
+from schemas.scoring import CandidateScoreRow, ScorerName
+from schemas.selection import (
+    Quality,
+    SelectionHumanRow,
+    SelectionMethod,
+    SelectionPolicyRow,
+    SelectionRow,
+    SelectionSmallUpgradeRow,
+    SelectionVlmRow,
+    SplitRow,
+)
 from schemas.superres import SuperResRow
 
 __all__ = [
     "Quality",
     "SelectionMethod",
     "SelectionRow",
+    "SelectionHumanRow",
+    "SelectionPolicyRow",
+    "SelectionSmallUpgradeRow",
+    "SelectionVlmRow",
+    "CandidateScoreRow",
+    "ScorerName",
     "SplitRow",
     "CandidateRow",
     "FilterResultRow",

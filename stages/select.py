@@ -7,7 +7,7 @@ from datagen.config import Config, register_section
 from datagen.engine.contract import TableOutcome, TableStage, register_stage
 from datagen.selection import SelectConfig, run_select
 from datagen.store import Workspace
-from schemas import SelectionRow
+from schemas import SelectionPolicyRow
 
 register_section("select", SelectConfig)
 
@@ -15,9 +15,9 @@ register_section("select", SelectConfig)
 @register_stage
 class SelectStage(TableStage):
     name = "select"
-    version = 1
+    version = 2  # writes selections_policy (was the selections table)
     inputs = ("final_candidates", "filter_results", "objects")
-    outputs = (SelectionRow,)
+    outputs = (SelectionPolicyRow,)
     config_section = "select"
 
     def run(self, ws: Workspace, config: Config) -> TableOutcome:

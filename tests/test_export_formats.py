@@ -63,13 +63,13 @@ def test_export_parquet_has_the_schema_and_a_later_batch_with_values(workspaces,
 
     import datagen.export.omni3d as exporter
     from datagen.store import Workspace
-    from schemas import SelectionRow, rows_to_table
+    from schemas import SelectionHumanRow, rows_to_table
 
     shutil.copytree(workspaces["masks"].root, tmp_path / "ws")
     ws = Workspace.open(tmp_path / "ws")
     last = ws.query("SELECT annotation_id, candidate_id FROM selected WHERE candidate_id IS NOT NULL "
                     "ORDER BY annotation_id DESC LIMIT 1").to_pylist()[0]
-    ws.write_part("selections", "human-test.parquet", rows_to_table(SelectionRow, [SelectionRow(
+    ws.write_part("selections_human", "human-test.parquet", rows_to_table(SelectionHumanRow, [SelectionHumanRow(
         annotation_id=last["annotation_id"], candidate_id=last["candidate_id"], method="human",
         quality="good_fit")]))
     monkeypatch.setattr(exporter, "BATCH", 4)

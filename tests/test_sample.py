@@ -22,7 +22,8 @@ from schemas import (
     AnnotationRow,
     ImageRow,
     RotatedCandidateRow,
-    SelectionRow,
+    SelectionHumanRow,
+    SelectionPolicyRow,
     arrow_schema,
     columns_to_table,
 )
@@ -150,15 +151,19 @@ def make_sampling_workspace(
     bad_human = human[rng.random(len(human)) < 0.3]
     h_quality = np.where(np.isin(human, bad_human), "unacceptable_2d", "good_fit")
     h_cand = np.where(np.isin(human, bad_human), None, pol_cand[human]).astype(object)
-    sel_ann = np.concatenate([ann_id[obj], ann_id[obj[human]]])
-    sel = _table(SelectionRow, len(sel_ann), {
-        "annotation_id": sel_ann, "candidate_id": pa.array(np.concatenate([pol_cand, h_cand]), pa.string()),
-        "method": np.array(["policy"] * len(obj) + ["human"] * len(human)),
-        "quality": pa.array(np.concatenate([np.where(has_cand, None, "unacceptable_3d").astype(object),
-                                            h_quality.astype(object)]), pa.string()),
-        "reasons": pa.array([[]] * len(sel_ann), pa.list_(pa.string())),
+    pol = _table(SelectionPolicyRow, len(obj), {
+        "annotation_id": ann_id[obj], "candidate_id": pa.array(pol_cand, pa.string()),
+        "method": np.array(["policy"] * len(obj)),
+        "quality": pa.array(np.where(has_cand, None, "unacceptable_3d").astype(object), pa.string()),
+        "reasons": pa.array([[]] * len(obj), pa.list_(pa.string())),
     })
-    ws.write_part("selections", "select-table.parquet", sel)
+    ws.write_part("selections_policy", "select-table.parquet", pol)
+    hum = _table(SelectionHumanRow, len(human), {
+        "annotation_id": ann_id[obj[human]], "candidate_id": pa.array(h_cand, pa.string()),
+        "method": np.array(["human"] * len(human)), "quality": pa.array(h_quality.astype(object), pa.string()),
+        "reasons": pa.array([[]] * len(human), pa.list_(pa.string())),
+    })
+    ws.write_part("selections_human", "human-test.parquet", hum)
     return ws, {"bad_human": ann_id[obj[bad_human]]}
 
 
