@@ -877,7 +877,9 @@ def export(
 
 @app.command()
 def sample(
-    split: Annotated[list[str], typer.Option("--split", help="val and/or test (repeatable)")] = ["val", "test"],  # noqa: B006
+    split: Annotated[list[str], typer.Option("--split", help="val, test and/or human_pool (repeatable)")] = ["val", "test"],  # noqa: B006,E501
+    force: Annotated[bool, typer.Option("--force", help="redraw a split even though annotator tasks were built "
+                                                        "for it")] = False,
     workspace: WorkspaceOpt = None,
     set_: SetOpt = None,
     executor: ExecutorOpt = None,
@@ -887,25 +889,29 @@ def sample(
     """Three-phase balanced val/test sampling (set cover, balanced fill, patching); prints achieved vs target.
 
     First runs the stages up to select where they are missing or stale (the sample draws from the
-    selection), and says so; the sample is recorded as the `sample` stage's run.
+    selection), and says so; the sample is recorded as the `sample` stage's run. human_pool is the
+    balanced subset for annotators (same sampler, its own source shares). A split with annotator tasks
+    is never redrawn unless --force.
 
-    Example: datagen sample -w ws --split val --split test --set sample.val_images=500
+    Example: datagen sample -w ws --split val --split test --set sample.val_images=500 ;
+    datagen sample -w ws --split human_pool --set sample.human_pool_images=2000
     """
     import time
 
     from datagen.prerequisites import record_table_stage
     from datagen.sampling import sample_splits
+    from datagen.sampling.sample import SPLITS
 
     ws = _open(workspace)
     config = _config(ws, set_)
-    unknown = [s for s in split if not hasattr(config["sample"], f"{s}_images")]
+    unknown = [s for s in split if s not in SPLITS]
     if unknown:
-        _fail(f"unknown split {unknown[0]!r}: sample has budgets for val and test only")
+        _fail(f"unknown split {unknown[0]!r}: sample draws {', '.join(SPLITS)}")
     with _locked(ws, wait):
         _ensure(ws, "sample", ["select"], set_, executor, workers)
         t0 = time.perf_counter()
         try:
-            report = sample_splits(ws, config, splits=tuple(split), progress=True)
+            report = sample_splits(ws, config, splits=tuple(split), progress=True, force=force)
         except (ValueError, ConfigError) as e:
             _fail(str(e))
         record_table_stage(ws, "sample", set_, sum(s.n_images for s in report.splits), time.perf_counter() - t0)
@@ -917,15 +923,32 @@ def sample(
 def stats(
     workspace: WorkspaceOpt = None,
     html_file: Annotated[Path | None, typer.Option("--html", help="also write an HTML report with plots")] = None,
+    validation: Annotated[bool, typer.Option("--validation", help="the pipeline-validation table from the "
+                                                                  "accepted human judgements instead")] = False,
     as_json: JsonOpt = False,
 ) -> None:
-    """The dataset table per split and source, depth histogram, frequency groups, generator and filter figures.
+    """The dataset table per split and source, depth histogram, frequency groups, generator and filter figures;
+    with --validation, per-generator share and human rejection rate, score bins vs rejection (Spearman, AUC,
+    point-biserial r, per-criterion AUC, top-2 coverage) and batch pass rates.
 
-    Example: datagen stats -w ws --html report.html
+    Example: datagen stats -w ws --html report.html ; datagen stats -w ws --validation --html validation.html
     """
     from datagen.stats import compute_stats, write_html
 
     ws = _open(workspace)
+    if validation:
+        from datagen.human.validation import format_validation, validation_stats, write_validation_html
+
+        v = validation_stats(ws)
+        if as_json:
+            print(json.dumps(v, default=str))
+        else:
+            for line in format_validation(v):
+                console.print(line, markup=False, highlight=False)
+        if html_file:
+            write_validation_html(v, html_file)
+            err_console.print(f"wrote {html_file}", markup=False, highlight=False)
+        return
     st = compute_stats(ws)
     if as_json:
         print(json.dumps({k: v for k, v in st.items() if k != "depths_m"}, default=str))

@@ -62,6 +62,13 @@ class SampleConfig(Section):
     val_images: int = Field(2470, ge=0, description="val budget in image files (paper: 2,470); "
                                                    "patching exceeds it only when cover + patch need more")
     test_images: int = Field(2433, ge=0, description="test budget in image files (paper: 2,433)")
+    human_pool_images: int = Field(
+        1000, ge=0, description="human_pool budget in image files: the balanced subset annotators judge "
+        "(`datagen sample --split human_pool`, then `datagen tasks build --images-from human_pool`); drawn "
+        "from the files val and test left, by the same sampler")
+    human_pool_source_shares: dict[str, float] | None = Field(
+        None, description="target source shares of human_pool; default: equal shares over the sources "
+        "present in the workspace (its pool is every such source, V3Det included)")
     depth_edges_m: list[float] = Field(
         [10.0, 35.0, 100.0], description="depth bin edges, metres (bins: < e0, [e0, e1), ..., >= last)"
     )
@@ -91,7 +98,12 @@ class SampleConfig(Section):
             raise ValueError(f"depth_shares needs {len(edges) + 1} values (one per bin), got {len(self.depth_shares)}")
         if not self.source_shares:
             raise ValueError("source_shares must list at least one source")
-        for name, shares in (("depth_shares", self.depth_shares), ("source_shares", list(self.source_shares.values()))):
+        checks = [("depth_shares", self.depth_shares), ("source_shares", list(self.source_shares.values()))]
+        if self.human_pool_source_shares is not None:
+            if not self.human_pool_source_shares:
+                raise ValueError("human_pool_source_shares must list at least one source (or be left unset)")
+            checks.append(("human_pool_source_shares", list(self.human_pool_source_shares.values())))
+        for name, shares in checks:
             if min(shares) < 0 or abs(sum(shares) - 1.0) > 1e-6:
                 raise ValueError(f"{name} must be non-negative and sum to 1, got {shares}")
         return self
@@ -128,6 +140,7 @@ class SampleReport:
     excluded_files: int
     min_per_category: int
     kept: dict[str, int] = field(default_factory=dict)
+    tasked: dict[str, int] = field(default_factory=dict)  # splits kept because annotator tasks exist
 
     def split(self, name: str) -> SplitSummary:
         return next(s for s in self.splits if s.split == name)
@@ -139,7 +152,8 @@ class SampleReport:
             f" ({self.excluded_files} files left out: unlisted sources such as V3Det)"
         ]
         for name, n in sorted(self.kept.items()):
-            lines.append(f"kept existing split {name}: {n} images")
+            why = f" (it has {self.tasked[name]} annotator tasks: never redrawn)" if name in self.tasked else ""
+            lines.append(f"kept existing split {name}: {n} images{why}")
         k = self.min_per_category
         for s in self.splits:
             phases = ", ".join(f"{p} {s.phases.get(p, 0)}" for p in PHASES)
@@ -463,37 +477,92 @@ def _section(config: Config | SampleConfig) -> tuple[SampleConfig, str]:
     return cfg, f"{config.workspace.seed}:{cfg.seed}"
 
 
+SPLITS = ("val", "test", "human_pool")
+
+
+class TaskedSplitError(ValueError):
+    """A split that annotator tasks were built for: `sample` never redraws it unless forced."""
+
+
+def tasked_splits(ws: Workspace) -> dict[str, int]:
+    """split -> regular annotator tasks built for its images (``datagen tasks build``)."""
+    rows = ws.query("SELECT split, count(*) AS n FROM tasks WHERE role = 'regular' GROUP BY split").to_pylist()
+    return {r["split"]: int(r["n"]) for r in rows}
+
+
+def _human_pool_section(ws: Workspace, cfg: SampleConfig) -> SampleConfig:
+    """The section human_pool is drawn with: its own source shares (given, or equal over the sources present)."""
+    shares = cfg.human_pool_source_shares
+    if shares is None:
+        present = [r["source"] for r in ws.query("SELECT DISTINCT source FROM objects ORDER BY 1").to_pylist()]
+        shares = {src: 1.0 / len(present) for src in present} if present else dict(cfg.source_shares)
+    return cfg.model_copy(update={"source_shares": shares})
+
+
 def sample_splits(
     ws: Workspace, config: Config | SampleConfig, splits: Sequence[str] = ("val", "test"), progress: bool = False,
+    force: bool = False, keep_tasked: bool = False,
 ) -> SampleReport:
     """Sample the named splits (in order, each from the files the previous ones left) and write them.
 
     Writes ``splits`` and ``split_categories`` part ``sample-table.parquet``. Rows of splits not
     named here are kept (from this part) and, like rows of any other part, their files are left
-    out of the pool. Returns the report of achieved versus target distributions. ``progress`` shows
-    a bar of files picked per split against its budget (on stderr).
+    out of the pool. ``human_pool`` is drawn last, from its own pool (the sources of
+    :func:`_human_pool_section`, files of every split left out). A split with annotator tasks
+    (:func:`tasked_splits`) is never redrawn: with ``keep_tasked`` it is kept as it is (the stage does
+    this), otherwise TaskedSplitError is raised unless ``force``. Returns the report of achieved
+    versus target distributions. ``progress`` shows a bar of files picked per split against its budget
+    (on stderr).
     """
     cfg, seed = _section(config)
     splits = list(dict.fromkeys(splits))
     for s in splits:
-        if not hasattr(cfg, f"{s}_images"):
-            raise ValueError(f"unknown split {s!r}: sample has budgets for val and test only")
+        if s not in SPLITS:
+            raise ValueError(f"unknown split {s!r}: sample draws {', '.join(SPLITS)}")
+    tasked = {k: v for k, v in tasked_splits(ws).items() if k in splits}
+    if tasked and not force:
+        if keep_tasked:
+            splits = [s for s in splits if s not in tasked]
+        else:
+            name, n = next(iter(tasked.items()))
+            raise TaskedSplitError(
+                f"split {name} has {n} annotator tasks (`datagen tasks build`), so sample never redraws it; pass "
+                "--force to redraw it anyway (its tasks then point at images that may have left the split)")
+    splits = [s for s in splits if s != "human_pool"] + (["human_pool"] if "human_pool" in splits else [])
     fixed, ours = _existing_splits(ws, splits)
-    pool = _load_pool(ws, cfg, seed, fixed)
-    available = np.ones(pool.n_groups, dtype=bool)
     out_keys: list[np.ndarray] = []
     out_split: list[str] = []
     out_phase: list[np.ndarray] = []
     cat_tables: list[pa.Table] = []
     summaries: list[SplitSummary] = []
-    sources = list(cfg.source_shares)
     labels = depth_labels(cfg.depth_edges_m)
+    pool: _Pool | None = None
+    pool_files, pool_anns, excluded = 0, 0, 0
     with count_progress(progress) as bar:
         for split in splits:
+            scfg = cfg
+            if split == "human_pool":
+                scfg = _human_pool_section(ws, cfg)
+                drawn = pa.table({"file_key": pa.array(np.concatenate(out_keys).tolist() if out_keys else [],
+                                                       pa.string())})
+                con = ws.connect()
+                try:
+                    con.register("drawn", drawn)
+                    new_rows = con.sql("SELECT i.image_id, 'drawn' AS split, 'cover' AS phase FROM drawn d "
+                                       "JOIN images i USING (file_key)").to_arrow_table()
+                finally:
+                    con.close()
+                pool = _load_pool(ws, scfg, seed, pa.concat_tables([fixed, new_rows.cast(fixed.schema)]))
+                available = np.ones(pool.n_groups, dtype=bool)
+            elif pool is None:
+                pool = _load_pool(ws, cfg, seed, fixed)
+                available = np.ones(pool.n_groups, dtype=bool)
+                pool_files, pool_anns, excluded = pool.n_groups, len(pool.ann_group), pool.excluded_files
+            sources = list(scfg.source_shares)
             budget = int(getattr(cfg, f"{split}_images"))
             # The pool may hold fewer files than the budget; patching may exceed it (total fixed at the end).
             task = bar.add_task(f"sample {split}", total=min(budget, int(available.sum())), unit="files")
-            s = _SplitSampler(pool, cfg, available.copy(), budget, tick=lambda k, t=task: bar.advance(t, k))
+            s = _SplitSampler(pool, scfg, available.copy(), budget, tick=lambda k, t=task: bar.advance(t, k))
             if budget > 0:  # a zero budget means an empty split, not a patch-only one
                 s.cover()
                 s.fill(reserve_for_patch=True)
@@ -522,17 +591,21 @@ def sample_splits(
                 n_pool_categories=int((s.cat_avail > 0).sum()), n_categories=len(present), n_rare=int(rare.sum()),
                 n_short_in_pool=int(((s.cat_avail > 0) & (s.cat_avail < cfg.min_per_category)).sum()),
                 depth={lab: (float(s.depth[b] / tot), float(cfg.depth_shares[b])) for b, lab in enumerate(labels)},
-                sources={src: (float(s.source[k] / tot), float(cfg.source_shares[src]))
+                sources={src: (float(s.source[k] / tot), float(scfg.source_shares[src]))
                          for k, src in enumerate(sources)},
                 n_scenes=int((s.scene_files > 0).sum()) if pool.has_scene else None,
             ))
+    if pool is None:  # every named split was kept (tasked): nothing to draw
+        pool = _load_pool(ws, cfg, seed, fixed)
+        pool_files, pool_anns, excluded = pool.n_groups, len(pool.ann_group), pool.excluded_files
 
     split_rows = _write(ws, out_keys, out_split, out_phase, fixed, ours, cat_tables, splits)
     for summ in summaries:
         summ.n_images = split_rows.get(summ.split, 0)
     kept = {str(v["values"]): int(v["counts"]) for v in fixed["split"].value_counts().to_pylist()}
-    return SampleReport(splits=summaries, pool_files=pool.n_groups, pool_annotations=len(pool.ann_group),
-                        excluded_files=pool.excluded_files, min_per_category=cfg.min_per_category, kept=kept)
+    return SampleReport(splits=summaries, pool_files=pool_files, pool_annotations=pool_anns,
+                        excluded_files=excluded, min_per_category=cfg.min_per_category, kept=kept,
+                        tasked=tasked if keep_tasked and not force else {})
 
 
 def _write(
@@ -599,7 +672,7 @@ ORDER BY file_key LIMIT 20
 
 def run_sample(ws: Workspace, config: Config) -> TableOutcome:
     """The `sample` stage's work: sample val and test, return counts and the report lines."""
-    report = sample_splits(ws, config, ("val", "test"))
+    report = sample_splits(ws, config, ("val", "test"), keep_tasked=True)
     summary: dict[str, Any] = {
         "lines": report.format_report().splitlines(),
         **{f"{s.split}_images": s.n_images for s in report.splits},
