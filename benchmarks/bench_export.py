@@ -1,11 +1,14 @@
 """Export throughput and memory at scale: 1M images / 4M annotations, Omni3D JSON, --no-depth.
 
-    .venv/bin/python benchmarks/bench_export.py [--images 1000000] [--per-image 4] [--split all]
+    .venv/bin/python benchmarks/bench_export.py [--images 1000000] [--per-image 4] [--split all] [--reference]
 
 Builds a workspace of generated rows (images, annotations, geometry, rotated candidates, policy
 selections; written with pyarrow, not timed), then runs `export_split(..., depth=False)` in a child
 process and prints seconds, annotations/s, peak RSS and the output size. Checks free disk first
-(the JSON of 4M annotations is ~6 GB).
+(the JSON of 4M annotations is ~6 GB). ``--reference`` also runs the per-row exporter this one
+replaced (tests/export_reference.py, main af69c18) on the same workspace, checks that both files
+are byte-identical and prints the speed ratio (the figure that holds across hosts; the reference
+took ~600 s at 4M annotations, so use a smaller ``--images`` with it).
 """
 
 from __future__ import annotations
@@ -128,13 +131,28 @@ def AnnotationRow_gt():  # noqa: N802
     return arrow_schema(AnnotationRow).field("gt_box3d").type
 
 
-def _export(root: str, out: str, split: str, q) -> None:
-    from datagen.export.omni3d import export_split
+def _export(root: str, out: str, split: str, q, which: str = "columnar") -> None:
+    if which == "reference":
+        from tests.export_reference import export_split
+    else:
+        from datagen.export.omni3d import export_split
 
     t0 = time.perf_counter()
     rep = export_split(Workspace.open(root), split, Path(out), depth=False)
     q.put((time.perf_counter() - t0, rep.images, rep.annotations,
            resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024))
+
+
+def _same_bytes(a: Path, b: Path, block: int = 1 << 24) -> bool:
+    if a.stat().st_size != b.stat().st_size:
+        return False
+    with open(a, "rb") as fa, open(b, "rb") as fb:
+        while True:
+            x, y = fa.read(block), fb.read(block)
+            if x != y:
+                return False
+            if not x:
+                return True
 
 
 def main() -> None:
@@ -143,6 +161,8 @@ def main() -> None:
     ap.add_argument("--per-image", type=int, default=4)
     ap.add_argument("--split", default="all")
     ap.add_argument("--dir", default=None, help="work folder (default: a temp dir)")
+    ap.add_argument("--reference", action="store_true",
+                    help="also run the per-row exporter it replaced; compare bytes and speed")
     args = ap.parse_args()
     base = Path(args.dir or tempfile.mkdtemp(prefix="bench_export_"))
     need_gb = args.images * args.per_image * 1.8e-6 + 2
@@ -155,14 +175,24 @@ def main() -> None:
         build(ws, args.images, args.per_image)
         print(f"generated {args.images} images / {args.images * args.per_image} annotations in "
               f"{time.perf_counter() - t0:.0f} s (not timed below)")
-        q = mp.get_context("spawn").Queue()
-        p = mp.get_context("spawn").Process(target=_export, args=(str(ws.root), str(base / "out"), args.split, q))
-        p.start()
-        secs, n_img, n_ann, rss = q.get()
-        p.join()
-        size = sum(f.stat().st_size for f in (base / "out").glob("*.json")) / 1e9
-        print(f"export --split {args.split} --no-depth: {n_img} images, {n_ann} annotations in {secs:.1f} s "
-              f"({n_ann / secs:,.0f} annotations/s), peak RSS {rss:,.0f} MB, output {size:.2f} GB")
+        results = {}
+        for which in ("columnar", "reference") if args.reference else ("columnar",):
+            q = mp.get_context("spawn").Queue()
+            out = base / f"out-{which}"
+            p = mp.get_context("spawn").Process(target=_export, args=(str(ws.root), str(out), args.split, q, which))
+            p.start()
+            secs, n_img, n_ann, rss = q.get()
+            p.join()
+            size = sum(f.stat().st_size for f in out.glob("*.json")) / 1e9
+            results[which] = secs
+            print(f"{which}: export --split {args.split} --no-depth: {n_img} images, {n_ann} annotations in "
+                  f"{secs:.1f} s ({n_ann / secs:,.0f} annotations/s), peak RSS {rss:,.0f} MB, output {size:.2f} GB",
+                  flush=True)
+        if args.reference:
+            name = f"{args.split}.json"
+            same = _same_bytes(base / "out-columnar" / name, base / "out-reference" / name)
+            print(f"columnar / reference: {results['reference'] / results['columnar']:.1f}x faster, "
+                  f"output {'byte-identical' if same else 'DIFFERENT'}")
     finally:
         if not args.dir:
             shutil.rmtree(base, ignore_errors=True)

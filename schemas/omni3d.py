@@ -234,23 +234,43 @@ def omni3d_ignore_reasons_many(anns: list[dict[str, Any]], image_heights,
     def col(key: str, default: float) -> np.ndarray:
         return np.array([a.get(key, default) for a in anns], dtype=np.float64).reshape(n)
 
-    valid = validity_rules(np.array([bool(a.get("behind_camera")) for a in anns], dtype=bool),
-                           np.array([bool(a.get("valid3D", False)) for a in anns], dtype=bool),
-                           np.array([a["dimensions"] for a in anns], dtype=np.float64).reshape(n, 3),
-                           col("lidar_pts", -1), col("segmentation_pts", -1), col("depth_error", -1))
-    box = loader_boxes_xyxy([a.get("bbox2D_tight") for a in anns], [a.get("bbox2D_proj") for a in anns],
-                            [a.get("bbox2D_trunc") for a in anns], settings)
-    train = training_filter_rules([a["center_cam"][2] for a in anns], box[:, 3] - box[:, 1], image_heights,
-                                  col("truncation", -1), col("visibility", -1), settings,
-                                  [a.get("category_name") for a in anns])
+    return omni3d_ignore_reasons_arrays(
+        np.array([bool(a.get("behind_camera")) for a in anns], dtype=bool),
+        np.array([bool(a.get("valid3D", False)) for a in anns], dtype=bool),
+        np.array([a["dimensions"] for a in anns], dtype=np.float64).reshape(n, 3),
+        col("lidar_pts", -1), col("segmentation_pts", -1), col("depth_error", -1),
+        [a.get("bbox2D_tight") for a in anns], [a.get("bbox2D_proj") for a in anns],
+        [a.get("bbox2D_trunc") for a in anns], [a["center_cam"][2] for a in anns], image_heights,
+        col("truncation", -1), col("visibility", -1), [a.get("category_name") for a in anns], settings)
+
+
+def omni3d_ignore_reasons_arrays(behind_camera, valid3d, dims, lidar_pts, segmentation_pts, depth_error,
+                                 tight, proj, trunc, center_z, image_heights, truncation, visibility,
+                                 category_name, settings: dict[str, Any] | None = None) -> list[list[str]]:
+    """:func:`omni3d_ignore_reasons_many` over columns of N annotations (the exporter's form).
+
+    behind_camera, valid3d (N,) bool; dims (N, 3) m; lidar_pts, segmentation_pts, depth_error,
+    truncation, visibility (N,), -1 = unknown; tight, proj, trunc (N, 4) XYXY px (NaN / None rows
+    where missing); center_z (N,) m; image_heights (N,) px; category_name (N,) str or None."""
+    n = len(center_z)
+    if n == 0:
+        return []
+    valid = validity_rules(behind_camera, valid3d, dims, lidar_pts, segmentation_pts, depth_error)
+    box = loader_boxes_xyxy(tight, proj, trunc, settings)
+    train = training_filter_rules(center_z, box[:, 3] - box[:, 1], image_heights, truncation, visibility,
+                                  settings, category_name)
     names = [*valid, *train]
     hits = np.stack([*valid.values(), *train.values()], axis=1)  # (N, rules)
     first = ("behind_camera", "not_valid3D")
     rest = [j for j, k in enumerate(names) if k not in first]
     hits[np.ix_(valid[first[0]] | valid[first[1]], rest)] = False  # the loaders stop at these two
     out: list[list[str]] = [[] for _ in range(n)]
-    for i in np.flatnonzero(hits.any(axis=1)).tolist():
-        out[i] = [names[j] for j in np.flatnonzero(hits[i]).tolist()]
+    rows = np.flatnonzero(hits.any(axis=1))
+    if len(rows):  # name each distinct combination of rules once
+        patterns, which = np.unique(hits[rows], axis=0, return_inverse=True)
+        named = [[names[j] for j in np.flatnonzero(pat).tolist()] for pat in patterns]
+        for i, k in zip(rows.tolist(), which.reshape(-1).tolist(), strict=True):
+            out[i] = list(named[k])
     return out
 
 

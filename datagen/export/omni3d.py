@@ -28,6 +28,7 @@ does not grow with the export.
 from __future__ import annotations
 
 import json
+import re
 import shutil
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -37,6 +38,7 @@ from typing import Any
 import numpy as np
 import orjson
 import pyarrow as pa
+import pyarrow.compute as pc
 
 from datagen.console import count_progress
 from datagen.geometry.boxes import box_corners
@@ -49,14 +51,13 @@ from schemas.omni3d import (
     Omni3DCategory,
     Omni3DImage,
     loader_boxes_xyxy,
-    omni3d_ignore_reasons_many,
+    omni3d_ignore_reasons_arrays,
 )
 
 SPLITS = ("train_human", "train_synthetic", "val", "test", "all")
 FORMATS = ("omni3d", "parquet", "predictions", "gt")
 BATCH = 50_000
 MEMORY_LIMIT = "2500MB"
-UNKNOWN3 = [-1.0, -1.0, -1.0]
 
 
 class ExportError(RuntimeError):
@@ -101,16 +102,20 @@ def _prepare(con, split: str) -> None:
     con.execute("""
         CREATE OR REPLACE TEMP TABLE export_image_ids AS
         SELECT image_id, CAST(row_number() OVER (ORDER BY image_id) AS BIGINT) AS int_id FROM export_images""")
-    # A narrow id table first; the wide rows (and the status views) are then read in id ranges.
-    con.execute("""
-        CREATE OR REPLACE TEMP TABLE export_ann AS
-        SELECT annotation_id, image_id, category_id,
-               CAST(row_number() OVER (ORDER BY annotation_id) AS BIGINT) AS ann_int_id
-        FROM annotations JOIN export_images USING (image_id) WHERE link_to IS NULL""")
     con.execute("""
         CREATE OR REPLACE TEMP TABLE export_categories AS
         SELECT category_id, CAST(row_number() OVER (ORDER BY category_id) AS BIGINT) AS int_id FROM (
           SELECT DISTINCT a.category_id FROM annotations a JOIN export_images USING (image_id))""")
+    # A narrow id table first (with the integer ids of image and category, so the wide query joins
+    # neither); the wide rows (and the status views) are then read in id ranges.
+    con.execute("""
+        CREATE OR REPLACE TEMP TABLE export_ann AS
+        SELECT x.annotation_id, x.image_id, x.category_id, x.ann_int_id, e.int_id AS image_int_id,
+               c.int_id AS category_int_id
+        FROM (SELECT annotation_id, image_id, category_id,
+                     CAST(row_number() OVER (ORDER BY annotation_id) AS BIGINT) AS ann_int_id
+              FROM annotations JOIN export_images USING (image_id) WHERE link_to IS NULL) x
+        JOIN export_image_ids e USING (image_id) JOIN export_categories c USING (category_id)""")
 
 
 IMAGES_SQL = """
@@ -121,22 +126,24 @@ FROM export_image_ids e JOIN images i USING (image_id) LEFT JOIN geometry g USIN
 ORDER BY e.int_id
 """
 
+# Per image, what the annotations need of it (sizes px, K of the working resolution): read once and
+# gathered by image int id, not joined into each annotation row.
+IMAGE_GEOMETRY_SQL = """
+SELECT e.int_id, i.width, i.height, g.K_px AS K_work, g.working_width, g.working_height
+FROM export_image_ids e JOIN images i USING (image_id) LEFT JOIN geometry g USING (image_id)
+ORDER BY e.int_id
+"""
+
 ANNOTATIONS_SQL = """
-SELECT x.annotation_id, x.ann_int_id, e.int_id AS image_int_id, i.width, i.height, c.int_id AS category_int_id,
+SELECT x.annotation_id, x.ann_int_id, x.image_int_id, x.category_int_id,
        a.category_id, a.bbox_xyxy, a.iscrowd, a.mask_rle, a.source,
-       st.ignore3D, st.reasons, st.method, st.quality, st.candidate_id,
-       cand.generator, cand.center_cam, cand.dimensions, cand.R_cam, cand.occlusion_ratio, cand.n_points,
-       g.K_px AS K_work, g.working_width, g.working_height
+       st.ignore3D, st.reasons, st.selection_method AS method, st.quality, st.selected_candidate_id AS candidate_id,
+       cand.generator, cand.center_cam, cand.dimensions, cand.R_cam, cand.occlusion_ratio, cand.n_points
 FROM export_ann x
 JOIN annotations a USING (annotation_id)
-JOIN export_image_ids e ON e.image_id = x.image_id
-JOIN images i ON i.image_id = x.image_id
-JOIN export_categories c ON c.category_id = x.category_id
-LEFT JOIN geometry g ON g.image_id = x.image_id
-LEFT JOIN (SELECT s.annotation_id, s.ignore3D, s.reasons, sel.method, sel.quality, sel.candidate_id
-           FROM annotation_status s LEFT JOIN selected sel USING (annotation_id)
-           WHERE s.annotation_id BETWEEN {lo_id} AND {hi_id}) st USING (annotation_id)
-LEFT JOIN final_candidates cand ON cand.candidate_id = st.candidate_id
+LEFT JOIN (SELECT * FROM annotation_status s WHERE s.annotation_id BETWEEN {lo_id} AND {hi_id}) st
+  USING (annotation_id)
+LEFT JOIN final_candidates cand ON cand.candidate_id = st.selected_candidate_id
 WHERE x.ann_int_id BETWEEN {lo} AND {hi}
 ORDER BY x.ann_int_id
 """
@@ -145,21 +152,17 @@ ORDER BY x.ann_int_id
 # The ingested ground truth (Omni3D sources, synth) in the same layout and id space as the export, so
 # `datagen eval predictions` can score the pipeline's own boxes: `--format gt`.
 GT_ANNOTATIONS_SQL = """
-SELECT x.annotation_id, x.ann_int_id, e.int_id AS image_int_id, i.width, i.height, c.int_id AS category_int_id,
+SELECT x.annotation_id, x.ann_int_id, x.image_int_id, x.category_int_id,
        a.category_id, a.bbox_xyxy, a.iscrowd, o.mask_rle, a.source,
        CASE WHEN o.gt_box3d IS NULL OR NOT o.gt_box3d.valid3D THEN 1 ELSE 0 END AS ignore3D,
        CASE WHEN o.gt_box3d IS NULL THEN ['no_ground_truth'] ELSE []::VARCHAR[] END AS reasons,
        'gt' AS method, NULL AS quality, CASE WHEN o.gt_box3d IS NOT NULL THEN 'gt' END AS candidate_id,
        'ground_truth' AS generator, o.gt_box3d.center_cam AS center_cam, o.gt_box3d.dimensions AS dimensions,
        o.gt_box3d.R_cam AS R_cam, 1.0 - coalesce(o.gt_box3d.visibility, 1.0) AS occlusion_ratio,
-       p.n_points, g.K_px AS K_work, g.working_width, g.working_height
+       p.n_points
 FROM export_ann x
 JOIN annotations a USING (annotation_id)
-JOIN export_image_ids e ON e.image_id = x.image_id
-JOIN images i ON i.image_id = x.image_id
-JOIN export_categories c ON c.category_id = x.category_id
 LEFT JOIN objects o USING (annotation_id)
-LEFT JOIN geometry g ON g.image_id = x.image_id
 LEFT JOIN object_points p USING (annotation_id)
 WHERE x.ann_int_id BETWEEN {lo} AND {hi}
 ORDER BY x.ann_int_id
@@ -169,34 +172,41 @@ ORDER BY x.ann_int_id
 ANN_CHUNK = 250_000
 
 
-def original_K(row: dict[str, Any]) -> np.ndarray:
-    """K of the original image: the geometry stage's (the dataset's, EXIF or default) scaled back to the
-    original resolution; the default when the image has no geometry row."""
-    return original_Ks([row.get("K_work")], [row.get("working_width")], [row["width"]], [row["height"]],
-                       [row.get("working_height")])[0]
-
-
 def original_Ks(K_work: list, working_width: list, width: list, height: list,
                 working_height: list | None = None) -> np.ndarray:
-    """Batch of :func:`original_K`: lists of length B -> (B, 3, 3). The working resolution scales each axis
-    by its own factor (an SR image capped at a long edge rounds its sides separately); without
-    ``working_height`` (or where it is missing) the height scales like the width."""
-    w = np.asarray(width, dtype=np.float64)
-    h = np.asarray(height, dtype=np.float64)
+    """K (B, 3, 3) px of B original images: the geometry stage's (the dataset's, EXIF or default) scaled back
+    to the original resolution; the default where an image has no geometry row (K_work None). Lists of
+    length B. The working resolution scales each axis by its own factor (an SR image capped at a long edge
+    rounds its sides separately); without ``working_height`` (or where it is missing) the height scales
+    like the width."""
+    n = len(width)
+    have = np.array([k is not None for k in K_work], dtype=bool).reshape(n)
+    Kw = np.full((n, 3, 3), np.nan)
+    ww = np.full(n, np.nan)
+    wh = np.full(n, np.nan)
+    if have.any():
+        idx = np.flatnonzero(have)
+        Kw[idx] = np.asarray([K_work[i] for i in idx], dtype=np.float64)
+        ww[idx] = np.asarray([working_width[i] for i in idx], dtype=np.float64)
+        if working_height is not None:
+            wh[idx] = [np.nan if working_height[i] is None else working_height[i] for i in idx]
+    return _original_Ks(Kw, have, ww, np.asarray(width, dtype=np.float64), np.asarray(height, dtype=np.float64), wh)
+
+
+def _original_Ks(K_work: np.ndarray, have: np.ndarray, working_width: np.ndarray, width: np.ndarray,
+                 height: np.ndarray, working_height: np.ndarray) -> np.ndarray:
+    """:func:`original_Ks` over arrays: K_work (B, 3, 3) px of the working resolution, used where ``have``
+    (B,) bool; working_width, working_height (B,) px (NaN height: scale it like the width); width,
+    height (B,) px of the original images."""
+    w, h = width, height
     out = default_intrinsics(1, 1)[None].repeat(len(w), 0)
     f = np.maximum(w, h)
     out[:, 0, 0], out[:, 1, 1], out[:, 0, 2], out[:, 1, 2] = f, f, (w - 1) / 2, (h - 1) / 2
-    have = np.array([k is not None for k in K_work], dtype=bool)
     if have.any():
-        idx = np.flatnonzero(have)
-        Kw = np.asarray([K_work[i] for i in idx], dtype=np.float64)
-        sx = np.asarray([working_width[i] for i in idx], dtype=np.float64) / w[have]
-        sy = sx.copy()
-        if working_height is not None:
-            wh = np.asarray([np.nan if working_height[i] is None else working_height[i] for i in idx],
-                            dtype=np.float64) / h[have]
-            sy = np.where(np.isfinite(wh), wh, sx)
-        out[have] = scale_intrinsics(Kw, 1.0 / sx, 1.0 / sy)
+        sx = working_width[have] / w[have]
+        wh = working_height[have] / h[have]
+        sy = np.where(np.isfinite(wh), wh, sx)
+        out[have] = scale_intrinsics(K_work[have], 1.0 / sx, 1.0 / sy)
     return out
 
 
@@ -227,116 +237,375 @@ def _sql_literal(s: str) -> str:
     return "'" + s.replace("'", "''") + "'"
 
 
-def _rle_area(rle: str | None, h: int, w: int) -> int:
-    if not rle:
-        return -1
-    from pycocotools import mask as mask_utils
-
-    return int(mask_utils.area({"size": [h, w], "counts": rle.encode()}))
+# ------------------------------------------------------------------------------------ columns of a batch
+# The export works on columns: a batch's values are numpy arrays / Python lists per field, computed at
+# once, and each field's JSON text comes from one orjson call over the whole column (so the bytes are
+# orjson's, as when it encoded one dict per record). Per-row Python dicts were the export's cost.
 
 
-def _coco_boxes(rows: list[dict[str, Any]], idx: list[int], unclipped: np.ndarray | None,
-                clipped: np.ndarray | None) -> tuple[list, list]:
-    """COCO ``bbox`` (XYWH px) and ``area`` (w * h px²) per row, of the box Omni3D's / WildDet3D's
-    loader uses (schemas.omni3d.loader_boxes_xyxy) over the values the record holds: the truncated
-    projection (rows ``idx``, -1 where unknown) else the projection, else the annotated 2D box."""
-    n = len(rows)
-    tight = np.array([r["bbox_xyxy"] if r["bbox_xyxy"] is not None else [np.nan] * 4 for r in rows],
-                     dtype=np.float64).reshape(n, 4)
+def _array(col: pa.Array, shape: tuple[int, ...]) -> np.ndarray:
+    """A (nested) list column of numbers -> float64 (N, *shape), NaN where a row (or a value) is null."""
+    n = len(col)
+    out = np.full((n, *shape), np.nan)
+    valid = col.is_valid().to_numpy(zero_copy_only=False)
+    if valid.any():
+        vals = col.filter(pa.array(valid)) if not valid.all() else col
+        for _ in shape:
+            vals = vals.flatten()
+        out[valid] = vals.to_numpy(zero_copy_only=False).astype(np.float64).reshape(-1, *shape)
+    return out
+
+
+def _ints(col: pa.Array, missing: int) -> np.ndarray:
+    """An integer (or bool) column -> int64 (N,), ``missing`` where null (int() of a float value)."""
+    return np.asarray(pc.fill_null(col, missing).to_numpy(zero_copy_only=False)).astype(np.int64)
+
+
+def _floats(col: pa.Array) -> np.ndarray:
+    return np.asarray(col.to_numpy(zero_copy_only=False), dtype=np.float64)
+
+
+@dataclass
+class _ImageColumns:
+    """One batch of exported images: (B,) arrays / lists; K (B, 3, 3) px of the original image."""
+
+    int_id: np.ndarray
+    datagen_id: list
+    source: list
+    dataset_id: np.ndarray
+    file_path: list
+    width: np.ndarray
+    height: np.ndarray
+    K: np.ndarray
+    gravity: np.ndarray
+    has_gravity: np.ndarray
+    depth_artifact: list
+
+
+def _image_columns(batch: pa.RecordBatch, ids: dict[str, int]) -> _ImageColumns:
+    c = batch.column
+    source = c("source").to_pylist()
+    K = _original_Ks(_array(c("K_work"), (3, 3)), c("K_work").is_valid().to_numpy(zero_copy_only=False),
+                     _floats(c("working_width")), _floats(c("width")), _floats(c("height")),
+                     _floats(c("working_height")))
+    return _ImageColumns(
+        int_id=_ints(c("int_id"), -1), datagen_id=c("image_id").to_pylist(), source=source,
+        dataset_id=np.array([ids.get(s, -1) for s in source], dtype=np.int64).reshape(-1),
+        file_path=c("file_path").to_pylist(), width=_ints(c("width"), -1), height=_ints(c("height"), -1), K=K,
+        gravity=_array(c("gravity_cam"), (3,)), has_gravity=c("gravity_cam").is_valid().to_numpy(zero_copy_only=False),
+        depth_artifact=c("depth_artifact").to_pylist())
+
+
+@dataclass
+class _ImageGeometry:
+    """Every exported image's sizes (M,) px and K (M, 3, 3) px of the original image, row = int id - 1."""
+
+    width: np.ndarray
+    height: np.ndarray
+    K: np.ndarray
+
+
+def _image_geometry(con) -> _ImageGeometry:
+    t = con.sql(IMAGE_GEOMETRY_SQL).arrow()
+    if hasattr(t, "read_all"):
+        t = t.read_all()
+    t = t.combine_chunks()
+    int_id = _ints(t.column("int_id").combine_chunks(), -1) if t.num_rows else np.zeros(0, dtype=np.int64)
+    if not np.array_equal(int_id, np.arange(1, len(int_id) + 1)):
+        raise ExportError("an exported image has several geometry rows (table `geometry`); rerun the geometry stage")
+    c = {k: t.column(k).combine_chunks() for k in t.column_names}
+    width, height = _floats(c["width"]), _floats(c["height"])
+    K = _original_Ks(_array(c["K_work"], (3, 3)), c["K_work"].is_valid().to_numpy(zero_copy_only=False),
+                     _floats(c["working_width"]), width, height, _floats(c["working_height"]))
+    return _ImageGeometry(width, height, K)
+
+
+@dataclass
+class _AnnotationColumns:
+    """One batch of exported annotations, field by field (the keys of schemas.omni3d.Omni3DAnnotation):
+    (N,) arrays / lists; boxes (N, 4) XYXY px of the original image (tight: NaN rows where the annotation
+    has none); center_cam, dimensions (N, 3) m; R_cam (N, 3, 3); bbox3D_cam (N, 8, 3) m; -1 = unknown."""
+
+    id: np.ndarray
+    image_id: np.ndarray
+    category_id: np.ndarray
+    category_name: list
+    bbox2D_tight: np.ndarray
+    tight_missing: np.ndarray
+    segmentation_pts: np.ndarray
+    lidar_pts: np.ndarray
+    human_quality: list
+    source_model: list
+    datagen_id: list
+    source: list
+    center_cam: np.ndarray
+    dimensions: np.ndarray
+    R_cam: np.ndarray
+    bbox3D_cam: np.ndarray
+    bbox2D_proj: np.ndarray
+    bbox2D_trunc: np.ndarray
+    behind_camera: np.ndarray
+    truncation: np.ndarray
+    visibility: np.ndarray
+    valid3D: np.ndarray
+    ignore_reasons: list
+    bbox: np.ndarray
+    area: np.ndarray
+    iscrowd: np.ndarray
+    has_box: np.ndarray
+
+    @property
+    def n(self) -> int:
+        return len(self.id)
+
+
+def _rle_areas(rles: list, heights: np.ndarray, widths: np.ndarray) -> np.ndarray:
+    """Mask areas px (N,) of COCO RLE strings, -1 where there is no mask."""
+    out = np.full(len(rles), -1, dtype=np.int64)
+    idx = [i for i, r in enumerate(rles) if r]
+    if idx:
+        from pycocotools import mask as mask_utils
+
+        out[idx] = mask_utils.area([{"size": [int(heights[i]), int(widths[i])], "counts": rles[i].encode()}
+                                    for i in idx])
+    return out
+
+
+def annotation_columns(batch: pa.RecordBatch, images: _ImageGeometry) -> _AnnotationColumns:
+    """The exported fields of one batch of ANNOTATIONS_SQL / GT_ANNOTATIONS_SQL rows, computed per column.
+
+    An annotation has a 3D box when it has a selected candidate with a centre and is not a crowd; the rest
+    get -1 boxes and ignore3D. The would-be valid ones then pass Omni3D's ``is_ignore`` rules (all at once)
+    and each is also a COCO detection annotation: ``bbox`` / ``area`` of the loader box, ``iscrowd``."""
+    c = batch.column
+    n = batch.num_rows
+    image_row = _ints(c("image_int_id"), -1) - 1
+    width, height = images.width[image_row], images.height[image_row]
+    iscrowd = pc.fill_null(c("iscrowd"), False).to_numpy(zero_copy_only=False).astype(bool)
+    has_box = (c("candidate_id").is_valid().to_numpy(zero_copy_only=False)
+               & c("center_cam").is_valid().to_numpy(zero_copy_only=False) & ~iscrowd)
+    idx = np.flatnonzero(has_box)
+    center = np.full((n, 3), -1.0)
+    dims = np.full((n, 3), -1.0)
+    R = np.full((n, 3, 3), -1.0)
+    corners = np.full((n, 8, 3), -1.0)
     proj = np.full((n, 4), -1.0)
     trunc = np.full((n, 4), -1.0)
-    if idx:
-        proj[idx], trunc[idx] = unclipped, clipped
+    behind = np.zeros(n, dtype=bool)
+    outside = np.full(n, -1.0)
+    visibility = np.full(n, -1.0)
+    if len(idx):
+        sel = pa.array(has_box)
+        center[idx] = _array(c("center_cam").filter(sel), (3,))
+        dims[idx] = _array(c("dimensions").filter(sel), (3,))
+        R[idx] = _array(c("R_cam").filter(sel), (3, 3))
+        K = images.K[image_row[idx]]
+        p = project_boxes(center[idx], dims[idx], R[idx], K, np.stack([width[idx], height[idx]], axis=1))
+        proj[idx] = np.nan_to_num(p.unclipped_xyxy, nan=-1.0)
+        trunc[idx] = np.nan_to_num(p.clipped_xyxy, nan=-1.0)
+        corners[idx] = np.round(box_corners(center[idx], dims[idx], R[idx]), 6)
+        behind[idx], outside[idx] = p.behind_camera, p.outside_fraction
+        occ_col = c("occlusion_ratio").filter(sel)
+        visibility[idx] = np.where(occ_col.is_valid().to_numpy(zero_copy_only=False), 1.0 - _floats(occ_col), -1.0)
+    tight = _array(c("bbox_xyxy"), (4,))
+    tight_missing = ~c("bbox_xyxy").is_valid().to_numpy(zero_copy_only=False)
+    # COCO bbox / area: the loader's box over the values the record holds.
     box = loader_boxes_xyxy(tight, proj, trunc)
     wh = box[:, 2:] - box[:, :2]
-    xywh = np.nan_to_num(np.concatenate([box[:, :2], wh], axis=1), nan=-1.0)
-    area = np.nan_to_num(wh[:, 0] * wh[:, 1], nan=-1.0)
-    return xywh.tolist(), area.tolist()
+    coco_bbox = np.nan_to_num(np.concatenate([box[:, :2], wh], axis=1), nan=-1.0)
+    coco_area = np.nan_to_num(wh[:, 0] * wh[:, 1], nan=-1.0)
+
+    status = c("ignore3D")
+    status_missing = ~status.is_valid().to_numpy(zero_copy_only=False)
+    ignore = np.where(status_missing, True, _ints(status, 1) != 0) | iscrowd | ~has_box
+    seg = _rle_areas(c("mask_rle").to_pylist(), height, width)
+    lidar = _ints(c("n_points"), -1)
+    category_name = c("category_id").to_pylist()
+    check = np.flatnonzero(~ignore)
+    omni = omni3d_ignore_reasons_arrays(
+        behind[check], np.ones(len(check), dtype=bool), dims[check], lidar[check], seg[check],
+        np.full(len(check), -1.0), tight[check], proj[check], trunc[check], center[check, 2], height[check],
+        outside[check], visibility[check], [category_name[i] for i in check])
+    reasons: list[list[str]] = [[] for _ in range(n)]
+    for i, why in zip(check.tolist(), omni, strict=True):
+        if why:
+            ignore[i] = True
+            reasons[i] = [f"omni3d:{w}" for w in why]
+    ignored = np.flatnonzero(ignore)
+    stated = c("reasons").take(pa.array(ignored)).to_pylist()
+    merged: dict[tuple, list[str]] = {}  # few distinct combinations: sort each once
+    for i, given in zip(ignored.tolist(), stated, strict=True):
+        if iscrowd[i]:
+            given = ["iscrowd"]
+        elif status_missing[i]:
+            given = given or ["not_lifted"]
+        key = (*(given or ()), *reasons[i])
+        if key not in merged:
+            merged[key] = sorted(set(key))
+        reasons[i] = merged[key]
+    method = c("method").to_pylist()
+    return _AnnotationColumns(
+        id=_ints(c("ann_int_id"), -1), image_id=_ints(c("image_int_id"), -1),
+        category_id=_ints(c("category_int_id"), -1), category_name=category_name, bbox2D_tight=tight,
+        tight_missing=tight_missing, segmentation_pts=seg, lidar_pts=lidar,
+        human_quality=[q if m == "human" else None for q, m in zip(c("quality").to_pylist(), method, strict=True)],
+        source_model=c("generator").to_pylist(), datagen_id=c("annotation_id").to_pylist(),
+        source=c("source").to_pylist(), center_cam=center, dimensions=dims, R_cam=R, bbox3D_cam=corners,
+        bbox2D_proj=proj, bbox2D_trunc=trunc, behind_camera=behind, truncation=outside, visibility=visibility,
+        valid3D=~ignore, ignore_reasons=reasons, bbox=coco_bbox, area=coco_area, iscrowd=iscrowd.astype(np.int64),
+        has_box=has_box)
 
 
-def annotation_records(batch: pa.RecordBatch) -> Iterator[dict[str, Any]]:
-    """Omni3D annotation dicts for one batch; projection, corners and K are computed for the whole batch.
+# ------------------------------------------------------------------------------------------- JSON text
 
-    Each is also a COCO detection annotation: ``bbox`` / ``area`` of the loader box, ``iscrowd``."""
-    rows = batch.to_pylist()
-    has_box = [r["candidate_id"] is not None and r["center_cam"] is not None and not r["iscrowd"] for r in rows]
-    idx = [i for i, h in enumerate(has_box) if h]
-    proj: dict[int, tuple] = {}
-    unclipped_a = clipped_a = None
-    if idx:
-        center = np.array([rows[i]["center_cam"] for i in idx], dtype=np.float64)
-        dims = np.array([rows[i]["dimensions"] for i in idx], dtype=np.float64)
-        R = np.array([rows[i]["R_cam"] for i in idx], dtype=np.float64)
-        K = original_Ks([rows[i]["K_work"] for i in idx], [rows[i]["working_width"] for i in idx],
-                        [rows[i]["width"] for i in idx], [rows[i]["height"] for i in idx],
-                        [rows[i]["working_height"] for i in idx])
-        sizes = np.array([[rows[i]["width"], rows[i]["height"]] for i in idx], dtype=np.float64)
-        p = project_boxes(center, dims, R, K, sizes)
-        # Lists built once per batch: numpy -> Python conversion per row is what made export slow.
-        unclipped_a = np.nan_to_num(p.unclipped_xyxy, nan=-1.0)
-        clipped_a = np.nan_to_num(p.clipped_xyxy, nan=-1.0)
-        unclipped, clipped = unclipped_a.tolist(), clipped_a.tolist()
-        corners = np.round(box_corners(center, dims, R), 6).tolist()
-        behind, outside = p.behind_camera.tolist(), p.outside_fraction.tolist()
-        proj = {i: (unclipped[k], clipped[k], behind[k], outside[k], corners[k]) for k, i in enumerate(idx)}
-    coco_bbox, coco_area = _coco_boxes(rows, idx, unclipped_a, clipped_a)
-    recs: list[tuple[dict[str, Any], bool, list[str]]] = []
-    for n, r in enumerate(rows):
-        reasons = list(r["reasons"] or [])
-        ignore = bool(r["ignore3D"]) if r["ignore3D"] is not None else True
-        if r["iscrowd"]:
-            ignore, reasons = True, ["iscrowd"]
-        elif r["ignore3D"] is None:
-            reasons = reasons or ["not_lifted"]
-        rec: dict[str, Any] = {
-            "id": r["ann_int_id"], "image_id": r["image_int_id"], "category_id": r["category_int_id"],
-            "category_name": r["category_id"], "bbox2D_tight": r["bbox_xyxy"],
-            "segmentation_pts": _rle_area(r["mask_rle"], r["height"], r["width"]),
-            "lidar_pts": int(r["n_points"]) if r["n_points"] is not None else -1, "depth_error": -1,
-            "human_quality": r["quality"] if r["method"] == "human" else None,
-            "source_model": r["generator"], "datagen_id": r["annotation_id"], "source": r["source"],
-        }
-        if n in proj:
-            unclipped, clipped, behind, outside, corners = proj[n]
-            rec.update({
-                "center_cam": r["center_cam"], "dimensions": r["dimensions"], "R_cam": r["R_cam"],
-                "bbox3D_cam": corners, "bbox2D_proj": unclipped, "bbox2D_trunc": clipped,
-                "behind_camera": behind, "truncation": outside,
-                "visibility": 1.0 - r["occlusion_ratio"] if r["occlusion_ratio"] is not None else -1.0,
-            })
+
+# A column's JSON texts: (opening, N bodies, closing) - the pieces every row shares stay out of the
+# per-row strings (Arrow joins them); or one bytes value for every row; or a list of N texts, None
+# where the row leaves the key out.
+Texts = tuple[bytes, list[bytes], bytes]
+
+
+def _json_numbers(a: np.ndarray) -> Texts:
+    """orjson's text of each row of a numeric or bool (N,), (N, k) or (N, k, m) array (NaN -> null)."""
+    depth = a.ndim - 1
+    open_, close = b"[" * depth, b"]" * depth
+    if len(a) == 0:
+        return open_, [], close
+    # One orjson call over the array (its float text is the same as for Python floats), split per row:
+    # numbers hold no brackets or commas.
+    text = orjson.dumps(np.ascontiguousarray(a), option=orjson.OPT_SERIALIZE_NUMPY)
+    if depth == 0:
+        return b"", text[1:-1].split(b","), b""
+    return open_, text[1 + depth:-1 - depth].split(close + b"," + open_), close
+
+
+def _json_strings(values: list) -> Texts | bytes:
+    """orjson's text of each value of a list of str (None -> null)."""
+    present = [v for v in values if v is not None]
+    if not present:
+        return b"null"
+    # Inside an encoded string every quote is escaped, so '","' only ever separates two elements.
+    bodies = orjson.dumps(present)[2:-2].split(b'","')
+    if len(present) == len(values):
+        return b'"', bodies, b'"'
+    it = iter(bodies)
+    return b"", [b"null" if v is None else b'"' + next(it) + b'"' for v in values], b""
+
+
+def _json_reasons(cols: _AnnotationColumns) -> Texts:
+    """``ignore_reasons``: [] for the valid rows, one orjson call per ignored row."""
+    texts = [b"[]"] * cols.n
+    done: dict[int, bytes] = {}  # rows share their reason lists (annotation_columns)
+    for i in np.flatnonzero(~cols.valid3D).tolist():
+        r = cols.ignore_reasons[i]
+        t = done.get(id(r))
+        if t is None:
+            t = done[id(r)] = orjson.dumps(r)
+        texts[i] = t
+    return b"", texts, b""
+
+
+def _json_rows(fields: list[tuple[str, Any]], n: int) -> pa.Array:
+    """One JSON object per row (N,), keys in the given order: (key, texts) pairs (``Texts``, one bytes
+    value for every row, or a list of N bytes with None where the row leaves the key out)."""
+    parts: list[Any] = []
+    literal = b"{"
+    for i, (key, texts) in enumerate(fields):
+        sep = (b"" if i == 0 else b",") + orjson.dumps(key) + b":"
+        if isinstance(texts, bytes):
+            literal += sep + texts
+        elif isinstance(texts, list):  # an optional key: its separator travels with its value
+            parts += [pa.scalar(literal, pa.binary()),
+                      pa.array([b"" if t is None else sep + t for t in texts], pa.binary())]
+            literal = b""
         else:
-            ignore = True
-            rec.update({"center_cam": UNKNOWN3, "dimensions": UNKNOWN3, "R_cam": [UNKNOWN3] * 3,
-                        "bbox3D_cam": [UNKNOWN3] * 8, "bbox2D_proj": [-1.0] * 4, "bbox2D_trunc": [-1.0] * 4,
-                        "behind_camera": False, "truncation": -1.0, "visibility": -1.0})
-        if not ignore:
-            rec["valid3D"] = True
-        recs.append((rec, ignore, reasons))
-    # Omni3D's is_ignore over the batch's would-be valid records at once (per-row numpy was the cost).
-    check = [n for n, (_, ignore, _) in enumerate(recs) if not ignore]
-    omni = dict(zip(check, omni3d_ignore_reasons_many([recs[n][0] for n in check], [rows[n]["height"] for n in check]),
-                    strict=True))
-    for n, (rec, ignore, reasons) in enumerate(recs):
-        if omni.get(n):
-            ignore = True
-            reasons = reasons + [f"omni3d:{w}" for w in omni[n]]
-        r = rows[n]
-        rec["valid3D"] = not ignore
-        rec["ignore3D"] = int(ignore)
-        rec["ignore_reasons"] = sorted(set(reasons)) if ignore else []
+            open_, bodies, close = texts
+            parts += [pa.scalar(literal + sep + open_, pa.binary()), pa.array(bodies, pa.binary())]
+            literal = close
+    parts.append(pa.scalar(literal + b"}", pa.binary()))
+    if not any(isinstance(p, pa.Array) for p in parts):
+        parts.insert(0, pa.array([b""] * n, pa.binary()))
+    return pc.binary_join_element_wise(*parts, pa.scalar(b"", pa.binary()))
+
+
+def _tight_texts(cols: _AnnotationColumns) -> Texts:
+    """``bbox2D_tight``: null where the annotation has no box."""
+    open_, bodies, close = _json_numbers(np.where(cols.tight_missing[:, None], 0.0, cols.bbox2D_tight))
+    if not cols.tight_missing.any():
+        return open_, bodies, close
+    texts = [open_ + b + close for b in bodies]
+    for i in np.flatnonzero(cols.tight_missing).tolist():
+        texts[i] = b"null"
+    return b"", texts, b""
+
+
+def annotation_json(cols: _AnnotationColumns) -> pa.Array:
+    """The Omni3D annotation objects of one batch as JSON text (N,) (keys in Omni3DAnnotation's order)."""
+    ignored = ~cols.valid3D
+    return _json_rows([
+        ("id", _json_numbers(cols.id)), ("image_id", _json_numbers(cols.image_id)),
+        ("category_id", _json_numbers(cols.category_id)), ("category_name", _json_strings(cols.category_name)),
+        ("bbox2D_tight", _tight_texts(cols)), ("segmentation_pts", _json_numbers(cols.segmentation_pts)),
+        ("lidar_pts", _json_numbers(cols.lidar_pts)), ("depth_error", b"-1"),
+        ("human_quality", _json_strings(cols.human_quality)), ("source_model", _json_strings(cols.source_model)),
+        ("datagen_id", _json_strings(cols.datagen_id)), ("source", _json_strings(cols.source)),
+        ("center_cam", _json_numbers(cols.center_cam)), ("dimensions", _json_numbers(cols.dimensions)),
+        ("R_cam", _json_numbers(cols.R_cam)), ("bbox3D_cam", _json_numbers(cols.bbox3D_cam)),
+        ("bbox2D_proj", _json_numbers(cols.bbox2D_proj)), ("bbox2D_trunc", _json_numbers(cols.bbox2D_trunc)),
+        ("behind_camera", _json_numbers(cols.behind_camera)), ("truncation", _json_numbers(cols.truncation)),
+        ("visibility", _json_numbers(cols.visibility)), ("valid3D", _json_numbers(cols.valid3D)),
+        ("ignore3D", _json_numbers(ignored.astype(np.int64))),
+        ("ignore_reasons", _json_reasons(cols)),
         # Last, so the Omni3D fields keep their bytes; COCO tools (COCOeval "bbox") read these.
-        rec["bbox"], rec["area"], rec["iscrowd"] = coco_bbox[n], coco_area[n], int(bool(r["iscrowd"]))
-        yield rec
+        ("bbox", _json_numbers(cols.bbox)), ("area", _json_numbers(cols.area)),
+        ("iscrowd", _json_numbers(cols.iscrowd)),
+    ], cols.n)
+
+
+def _prediction_json(cols: _AnnotationColumns) -> pa.Array:
+    """The rows with a 3D box as `datagen eval predictions` records (score 1), JSON text."""
+    keep = cols.has_box & ~np.all(cols.center_cam == -1.0, axis=1)
+    idx = np.flatnonzero(keep)
+    sub = {k: [getattr(cols, k)[i] for i in idx] if isinstance(getattr(cols, k), list) else getattr(cols, k)[idx]
+           for k in ("image_id", "category_id", "category_name", "center_cam", "dimensions", "R_cam")}
+    open_, tight, close = _tight_texts(cols)
+    return _json_rows([
+        ("image_id", _json_numbers(sub["image_id"])), ("category_id", _json_numbers(sub["category_id"])),
+        ("category_name", _json_strings(sub["category_name"])), ("score", b"1.0"), ("score_2d", b"1.0"),
+        ("bbox2D_xyxy", (open_, [tight[i] for i in idx], close)), ("center_cam", _json_numbers(sub["center_cam"])),
+        ("dimensions", _json_numbers(sub["dimensions"])), ("R_cam", _json_numbers(sub["R_cam"])),
+    ], len(idx))
+
+
+def image_json(cols: _ImageColumns, file_paths: list[str]) -> pa.Array:
+    """The Omni3D image objects of one batch as JSON text (keys in Omni3DImage's order; ``gravity_cam``
+    only where the image has one)."""
+    open_, gravity, close = _json_numbers(cols.gravity)
+    return _json_rows([
+        ("id", _json_numbers(cols.int_id)), ("dataset_id", _json_numbers(cols.dataset_id)),
+        ("dataset_name", _json_strings(cols.source)), ("file_path", _json_strings(file_paths)),
+        ("width", _json_numbers(cols.width)), ("height", _json_numbers(cols.height)), ("K", _json_numbers(cols.K)),
+        ("src_90_rotate", b"0"), ("src_flagged", b"false"), ("datagen_id", _json_strings(cols.datagen_id)),
+        ("gravity_cam", [open_ + g + close if has else None
+                         for g, has in zip(gravity, cols.has_gravity.tolist(), strict=True)]),
+    ], len(cols.int_id))
 
 
 class _JsonArrayWriter:
+    """Writes batches of JSON texts as the elements of one array, ",\\n" between them."""
+
     def __init__(self, fh):
         self.fh = fh
         self.first = True
 
-    def write(self, obj: Any) -> None:
-        # orjson: the per-row JSON encoding dominated the export with the standard library.
-        self.fh.write(("" if self.first else ",\n") + orjson.dumps(obj).decode())
+    def write(self, texts: pa.Array) -> None:
+        if len(texts) == 0:
+            return
+        lists = pa.ListArray.from_arrays(pa.array([0, len(texts)], pa.int32()), texts)
+        joined = pc.binary_join(lists, pa.scalar(b",\n", pa.binary()))[0].as_buffer()
+        if not self.first:
+            self.fh.write(b",\n")
+        self.fh.write(joined)
         self.first = False
 
 
@@ -398,34 +667,26 @@ def export_split(ws: Workspace, split: str, out_dir: Path, fmt: str = "omni3d", 
         final = out_dir / {"omni3d": f"{split}.json", "gt": f"{split}_gt.json"}.get(fmt, split)
         if fmt == "parquet":
             return _export_parquet(ws, con, final, categories, report, depth, ids, ticks)
-        with open(tmp, "w") as fh:
-            fh.write('{"info":' + json.dumps({"name": "datagen export", "split": split, "id": split,
-                                              "version": "1", "source": "datagen"}) + ',\n"categories":')
-            fh.write(json.dumps(categories) + ',\n"images":[\n')
+        with open(tmp, "wb") as fh:
+            fh.write(('{"info":' + json.dumps({"name": "datagen export", "split": split, "id": split,
+                                               "version": "1", "source": "datagen"}) + ',\n"categories":'
+                      + json.dumps(categories) + ',\n"images":[\n').encode())
             w = _JsonArrayWriter(fh)
             for batch in _batches(con, IMAGES_SQL, ticks.images):
-                rows = batch.to_pylist()
-                Ks = original_Ks([r["K_work"] for r in rows], [r["working_width"] for r in rows],
-                                 [r["width"] for r in rows], [r["height"] for r in rows],
-                                 [r["working_height"] for r in rows]).tolist()
-                for r, K in zip(rows, Ks, strict=True):
-                    w.write({"id": r["int_id"], "dataset_id": ids.get(r["source"], -1),
-                             "dataset_name": r["source"], "file_path": _image_path(r, out_dir,
-                             copy_images), "width": r["width"], "height": r["height"], "K": K,
-                             "src_90_rotate": 0, "src_flagged": False, "datagen_id": r["image_id"],
-                             **({"gravity_cam": r["gravity_cam"]} if r["gravity_cam"] is not None else {})})
-                    report.images += 1
-                    if depth and r["depth_artifact"]:
-                        _write_depth(ws, r, out_dir / "depth" / split, ids.get(r["source"], -1))
-                        report.depth_maps += 1
-            fh.write('\n],\n"annotations":[\n')
+                cols = _image_columns(batch, ids)
+                w.write(image_json(cols, _image_paths(cols, out_dir, copy_images)))
+                report.images += len(cols.int_id)
+                if depth:
+                    report.depth_maps += _write_depths(ws, cols, out_dir / "depth" / split)
+            fh.write(b'\n],\n"annotations":[\n')
             w = _JsonArrayWriter(fh)
+            images = _image_geometry(con)
             for batch in _batches(con, ann_sql, ticks.annotations):
-                for rec in annotation_records(batch):
-                    w.write(rec)
-                    report.annotations += 1
-                    report.valid += rec["valid3D"]
-            fh.write("\n]}\n")
+                cols = annotation_columns(batch, images)
+                w.write(annotation_json(cols))
+                report.annotations += cols.n
+                report.valid += int(cols.valid3D.sum())
+            fh.write(b"\n]}\n")
         tmp.replace(final)
         report.ignored = report.annotations - report.valid
         report.files.append(str(final))
@@ -435,28 +696,50 @@ def export_split(ws: Workspace, split: str, out_dir: Path, fmt: str = "omni3d", 
         con.close()
 
 
-def _image_path(r: dict, out_dir: Path, copy: bool) -> str:
-    src = Path(r["file_path"])
-    if not copy:
-        return str(src)
-    dst = out_dir / "images" / f"{r['int_id']}{src.suffix}"
+# A path str(Path(p)) would rewrite: repeated or trailing slashes, "." components, or empty.
+_NOT_NORMAL = re.compile(r"//|(?:^|/)\.(?:/|$)|./$")
+
+
+def _image_paths(cols: _ImageColumns, out_dir: Path, copy: bool) -> list[str]:
+    """``file_path`` of each image as written: the source path as pathlib spells it, or (``copy``) the
+    copied file's path relative to the export folder."""
+    if copy:
+        return [_copy_image(src, int(i), out_dir) for src, i in zip(cols.file_path, cols.int_id.tolist(), strict=True)]
+    return [str(Path(p)) if not p or _NOT_NORMAL.search(p) else p for p in cols.file_path]
+
+
+def _copy_image(file_path: str, int_id: int, out_dir: Path) -> str:
+    src = Path(file_path)
+    dst = out_dir / "images" / f"{int_id}{src.suffix}"
     dst.parent.mkdir(parents=True, exist_ok=True)
     if not dst.exists():
         shutil.copyfile(src, dst)
     return str(dst.relative_to(out_dir))
 
 
-def _write_depth(ws: Workspace, r: dict, folder: Path, dataset_id: int) -> None:
+def _write_depths(ws: Workspace, cols: _ImageColumns, folder: Path) -> int:
+    """Write the depth maps of a batch's images that have one; returns how many."""
+    n = 0
+    for k, artifact in enumerate(cols.depth_artifact):
+        if artifact:
+            _write_depth(ws, artifact, int(cols.int_id[k]), int(cols.width[k]), int(cols.height[k]), folder,
+                         int(cols.dataset_id[k]))
+            n += 1
+    return n
+
+
+def _write_depth(ws: Workspace, artifact: str, int_id: int, width: int, height: int, folder: Path,
+                 dataset_id: int) -> None:
     """The depth map at the original image's size: nearest neighbour under the pixel-centre convention
     (:func:`resize_nearest`), so a map at an integer multiple of it (a super-resolved working
     resolution) comes back exactly."""
     folder.mkdir(parents=True, exist_ok=True)
-    path = folder / f"{dataset_id}_{r['int_id']}.npz"
+    path = folder / f"{dataset_id}_{int_id}.npz"
     if path.exists():
         return
-    d = np.load(ws.abspath(r["depth_artifact"]))
-    if d.shape != (r["height"], r["width"]):
-        d = resize_nearest(d, (r["width"], r["height"]))
+    d = np.load(ws.abspath(artifact))
+    if d.shape != (height, width):
+        d = resize_nearest(d, (width, height))
     tmp = folder / f".{path.stem}.partial.npz"
     np.savez_compressed(tmp, depth=(d * 1000.0).astype(np.float32))
     tmp.replace(path)
@@ -465,38 +748,48 @@ def _write_depth(ws: Workspace, r: dict, folder: Path, dataset_id: int) -> None:
 def _export_predictions(con, out_dir: Path, split: str, report: ExportReport, ticks: _Ticks) -> ExportReport:
     path = out_dir / f"{split}_predictions.json"
     tmp = out_dir / f".{split}_predictions.partial"
-    with open(tmp, "w") as fh:
-        fh.write("[\n")
+    with open(tmp, "wb") as fh:
+        fh.write(b"[\n")
         w = _JsonArrayWriter(fh)
+        images = _image_geometry(con)
         for batch in _batches(con, ANNOTATIONS_SQL, ticks.annotations):
-            for rec in annotation_records(batch):
-                if rec["center_cam"] == UNKNOWN3:
-                    continue
-                w.write({"image_id": rec["image_id"], "category_id": rec["category_id"],
-                         "category_name": rec["category_name"], "score": 1.0, "score_2d": 1.0,
-                         "bbox2D_xyxy": rec["bbox2D_tight"], "center_cam": rec["center_cam"],
-                         "dimensions": rec["dimensions"], "R_cam": rec["R_cam"]})
-                report.annotations += 1
-        fh.write("\n]\n")
+            texts = _prediction_json(annotation_columns(batch, images))
+            w.write(texts)
+            report.annotations += len(texts)
+        fh.write(b"\n]\n")
     tmp.replace(path)
     report.files.append(str(path))
     return report
 
 
-def _records_table(records: list[dict[str, Any]], model) -> pa.Table:
-    """Export records -> Arrow table with the model's schema (schemas.omni3d), never one inferred from
-    the values (an all-null column of a first batch would be typed null). Raises ExportError when the
-    records' keys differ from the schema's fields or a non-null field holds nulls."""
+def _checked_table(columns: dict[str, Any], model) -> pa.Table:
+    """Columns -> Arrow table with the model's schema (schemas.omni3d), never one inferred from the values
+    (an all-null column of a first batch would be typed null). Raises ExportError when the columns differ
+    from the schema's fields or a non-null field holds nulls."""
     schema = arrow_schema(model)
-    if records and set(records[0]) != set(schema.names):
-        keys, names = set(records[0]), set(schema.names)
+    if set(columns) != set(schema.names):
+        keys, names = set(columns), set(schema.names)
         raise ExportError(f"{model.__name__}: records have fields {sorted(keys - names)} the schema lacks and "
                           f"lack {sorted(names - keys)}")
-    t = pa.Table.from_pylist(records, schema=schema)
+    arrays = []
+    for f in schema:
+        v = columns[f.name]
+        arrays.append(pa.array(v.tolist() if isinstance(v, np.ndarray) else v, type=f.type))
+    t = pa.Table.from_arrays(arrays, schema=schema)
     bad = [f.name for f, col in zip(schema, t.columns, strict=True) if not f.nullable and col.null_count]
     if bad:
         raise ExportError(f"{model.__name__}: null values in non-null fields {bad}")
     return t
+
+
+def _annotation_table(cols: _AnnotationColumns) -> pa.Table:
+    tight: list = cols.bbox2D_tight.tolist()
+    for i in np.flatnonzero(cols.tight_missing).tolist():
+        tight[i] = None
+    names = arrow_schema(Omni3DAnnotation).names
+    values = {k: getattr(cols, k) for k in names if k not in ("bbox2D_tight", "depth_error", "ignore3D")}
+    return _checked_table({**values, "bbox2D_tight": tight, "depth_error": np.full(cols.n, -1.0),
+                           "ignore3D": (~cols.valid3D).astype(np.int64)}, Omni3DAnnotation)
 
 
 def _export_parquet(ws, con, folder: Path, categories, report: ExportReport, depth: bool,
@@ -506,28 +799,32 @@ def _export_parquet(ws, con, folder: Path, categories, report: ExportReport, dep
     import pyarrow.parquet as pq
 
     folder.mkdir(parents=True, exist_ok=True)
-    images = []
-    for batch in _batches(con, IMAGES_SQL, ticks.images):
-        for r in batch.to_pylist():
-            images.append({"id": r["int_id"], "dataset_id": ids.get(r["source"], -1),
-                           "dataset_name": r["source"], "file_path": r["file_path"],
-                           "width": r["width"], "height": r["height"], "K": original_K(r).tolist(),
-                           "src_90_rotate": 0, "src_flagged": False, "datagen_id": r["image_id"],
-                           "gravity_cam": r["gravity_cam"]})
-            if depth and r["depth_artifact"]:
-                _write_depth(ws, r, folder / "depth", ids.get(r["source"], -1))
-                report.depth_maps += 1
-    pq.write_table(_records_table(images, Omni3DImage), folder / "images.parquet")
-    pq.write_table(_records_table(categories, Omni3DCategory), folder / "categories.parquet")
+    with pq.ParquetWriter(folder / "images.parquet", arrow_schema(Omni3DImage)) as writer:
+        for batch in _batches(con, IMAGES_SQL, ticks.images):
+            cols = _image_columns(batch, ids)
+            gravity: list = cols.gravity.tolist()
+            for i in np.flatnonzero(~cols.has_gravity).tolist():
+                gravity[i] = None
+            writer.write_table(_checked_table({
+                "id": cols.int_id, "dataset_id": cols.dataset_id, "dataset_name": cols.source,
+                "file_path": cols.file_path, "width": cols.width, "height": cols.height, "K": cols.K,
+                "src_90_rotate": np.zeros(len(cols.int_id), dtype=np.int64),
+                "src_flagged": np.zeros(len(cols.int_id), dtype=bool), "datagen_id": cols.datagen_id,
+                "gravity_cam": gravity}, Omni3DImage))
+            report.images += len(cols.int_id)
+            if depth:
+                report.depth_maps += _write_depths(ws, cols, folder / "depth")
+    pq.write_table(_checked_table({k: [c[k] for c in categories] for k in ("id", "name", "rare_category")},
+                                  Omni3DCategory), folder / "categories.parquet")
+    images = _image_geometry(con)
     with pq.ParquetWriter(folder / "annotations.parquet", arrow_schema(Omni3DAnnotation)) as writer:
         for batch in _batches(con, ANNOTATIONS_SQL, ticks.annotations):
-            recs = list(annotation_records(batch))
-            if not recs:
+            cols = annotation_columns(batch, images)
+            if not cols.n:
                 continue
-            writer.write_table(_records_table(recs, Omni3DAnnotation))
-            report.annotations += len(recs)
-            report.valid += sum(r["valid3D"] for r in recs)
-    report.images = len(images)
+            writer.write_table(_annotation_table(cols))
+            report.annotations += cols.n
+            report.valid += int(cols.valid3D.sum())
     report.ignored = report.annotations - report.valid
     report.files += [str(folder / f) for f in ("images.parquet", "categories.parquet", "annotations.parquet")]
     return report
