@@ -23,7 +23,7 @@ SPLIT_OF_IMAGE = """
 SELECT i.image_id,
        coalesce(s.split, CASE WHEN h.image_id IS NOT NULL THEN 'train_human' ELSE 'train_synthetic' END) AS split
 FROM images i
-LEFT JOIN splits s USING (image_id)
+LEFT JOIN (SELECT * FROM splits WHERE split IN ('val', 'test')) s USING (image_id)
 LEFT JOIN (SELECT DISTINCT o.image_id FROM selections x JOIN objects o USING (annotation_id)
            WHERE x.method = 'human') h USING (image_id)
 """

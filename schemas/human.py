@@ -23,7 +23,7 @@ import enum
 from pydantic import BaseModel, Field
 
 from schemas.base import Row
-from schemas.selection import Quality, SelectionRow
+from schemas.selection import Quality, SelectionHumanRow
 
 
 class Letter(enum.StrEnum):
@@ -195,13 +195,6 @@ class BatchReviewRow(Row):
     completed_at: dt.datetime | None = None
 
 
-class HumanSelectionRow(SelectionRow):
-    """An accepted human judgement as a selection (method ``human``), with where it came from."""
-
-    table_name = "selections_human"
-    primary_key = ("annotation_id", "method")
-
-    annotator_id: str
-    batch_id: str
-    task_id: str
-    judgement_id: str
+# The accepted human judgements as selections: the row model of ``selections_human`` is the selection
+# module's (the ``selections`` view unions it with the other selecting stages' tables).
+HumanSelectionRow = SelectionHumanRow

@@ -208,28 +208,33 @@ def perturb(ref: Box, gravity: np.ndarray, K: np.ndarray, image_wh: tuple[int, i
 # -- rendering ------------------------------------------------------------------------------------
 def render_tasks(tasks: list[Planned], out: TaskDir, cfg: TasksConfig) -> None:
     """Render every task's images into ``out`` (sets ``task.rendered``), one image file read at a time."""
-    by_image: dict[tuple[str, str], list[Planned]] = {}
+    by_ws: dict[str, list[Planned]] = {}
     for t in tasks:
-        by_image.setdefault((str(t.ws.root), t.image_id), []).append(t)
-    for (_, image_id), ts in by_image.items():
-        ws = ts[0].ws
-        geo = _geometry(ws, [image_id]).get(image_id)
-        if geo is None:
-            raise TaskBuildError(f"image {image_id} of workspace {ws.root} has no geometry row; run the pipeline "
-                                 "(`datagen run --until cap`) first")
-        try:
-            rgb = load_image(geo["file_path"], int(geo["width"]), int(geo["height"]), image_id)
-        except ShowError as e:
-            raise TaskBuildError(str(e)) from None
-        W, H = int(geo["width"]), int(geo["height"])
-        K = scale_intrinsics(np.asarray(geo["K_px"], float), W / geo["working_width"], H / geo["working_height"])
-        gravity = np.asarray(geo["gravity_cam"], float)
+        by_ws.setdefault(str(t.ws.root), []).append(t)
+    for ts_ws in by_ws.values():
+        ws = ts_ws[0].ws
+        geos = _geometry(ws, sorted({t.image_id for t in ts_ws}))
         op = ws.query("SELECT * FROM object_points WHERE list_contains(?, annotation_id)",
-                      [sorted({t.annotation_id for t in ts})]).to_pylist()
+                      [sorted({t.annotation_id for t in ts_ws})]).to_pylist()
         points = {k: v[0] for k, v in load_object_points(ws, op).items()}
-        for t in ts:
-            pts = points.get(t.annotation_id, np.zeros((0, 3)))
-            t.rendered = _render_one(t, rgb, K, gravity, pts, out, cfg)
+        by_image: dict[str, list[Planned]] = {}
+        for t in ts_ws:
+            by_image.setdefault(t.image_id, []).append(t)
+        for image_id, ts in by_image.items():
+            geo = geos.get(image_id)
+            if geo is None:
+                raise TaskBuildError(f"image {image_id} of workspace {ws.root} has no geometry row; run the pipeline "
+                                     "(`datagen run --until cap`) first")
+            try:
+                rgb = load_image(geo["file_path"], int(geo["width"]), int(geo["height"]), image_id)
+            except ShowError as e:
+                raise TaskBuildError(str(e)) from None
+            W, H = int(geo["width"]), int(geo["height"])
+            K = scale_intrinsics(np.asarray(geo["K_px"], float), W / geo["working_width"], H / geo["working_height"])
+            gravity = np.asarray(geo["gravity_cam"], float)
+            for t in ts:
+                pts = points.get(t.annotation_id, np.zeros((0, 3)))
+                t.rendered = _render_one(t, rgb, K, gravity, pts, out, cfg)
 
 
 def _point_colors(points: np.ndarray, K: np.ndarray, rgb: np.ndarray) -> np.ndarray:

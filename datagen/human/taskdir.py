@@ -18,6 +18,7 @@ so builds into the same DIR share them.
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import os
 import re
@@ -27,8 +28,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from PIL import Image
 
-from datagen.render.style import LETTER_RGB, encode_png
+from datagen.render.style import LETTER_RGB
 
 FORMAT = "datagen.tasks/1"
 INDEX = "index.json"
@@ -50,6 +52,15 @@ def _atomic_write(path: Path, data: bytes) -> None:
     os.replace(tmp, path)
 
 
+def _png(image: np.ndarray) -> bytes:
+    a = np.ascontiguousarray(image)
+    if a.dtype != np.uint8 or a.ndim != 3 or a.shape[2] != 3:
+        raise TaskDirError(f"expected an (H, W, 3) uint8 image, got {a.dtype} {a.shape}")
+    buf = io.BytesIO()
+    Image.fromarray(a).save(buf, format="PNG", compress_level=1)
+    return buf.getvalue()
+
+
 def _hex(rgb: tuple[int, int, int]) -> str:
     return "#{:02x}{:02x}{:02x}".format(*rgb)
 
@@ -61,8 +72,10 @@ class TaskDir:
         self.root = Path(root).resolve()
 
     def write_png(self, image: np.ndarray) -> str:
-        """Store an (H, W, 3) uint8 RGB image content-addressed; return its DIR-relative URL."""
-        data = encode_png(image)
+        """Store an (H, W, 3) uint8 RGB image content-addressed; return its DIR-relative URL. Light zlib
+        compression (level 1): a few times faster to write than level 6, ~30% larger files; equal arrays
+        still give equal bytes."""
+        data = _png(image)
         name = hashlib.blake2b(data, digest_size=16).hexdigest()
         rel = f"{IMAGES}/{name[:2]}/{name}.png"
         path = self.root / rel
