@@ -42,7 +42,8 @@ ANNOTATION_FIELDS = (
     "bbox3D_cam", "center_cam", "dimensions", "R_cam", "behind_camera", "visibility", "truncation",
     "segmentation_pts", "lidar_pts", "depth_error",
 )
-DATAGEN_ANNOTATION_FIELDS = ("ignore3D", "ignore_reasons", "human_quality", "source_model", "datagen_id")
+DATAGEN_ANNOTATION_FIELDS = ("ignore3D", "ignore_reasons", "human_quality", "source_model", "selection_method",
+                             "score_total", "datagen_id")
 # What makes the file a COCO detection file too (pycocotools' COCOeval "bbox", FiftyOne, detectron2).
 COCO_ANNOTATION_FIELDS = ("bbox", "area", "iscrowd")
 
@@ -96,6 +97,10 @@ class Omni3DAnnotation(BaseModel):
     depth_error: float
     human_quality: Quality | None = Field(description="the annotator's rating, when a human selected the box")
     source_model: str | None = Field(description="generator of the exported box")
+    selection_method: str | None = Field(description="how the box was chosen: human | vlm | geometric | policy "
+                                         "(gt in a ground-truth export); null when no selection ran")
+    score_total: int = Field(description="the scorer's total (0..11) of the exported box (vlm, else geometric); "
+                             "-1 when not scored")
     datagen_id: str
     source: Source
     center_cam: Vec3

@@ -60,7 +60,8 @@ def split_images_sql(split: str) -> str:
         return f"SELECT image_id FROM splits WHERE split = '{split}'"
     if split == "all":
         return "SELECT image_id FROM images"
-    train = "SELECT image_id FROM images WHERE image_id NOT IN (SELECT image_id FROM splits)"
+    train = ("SELECT image_id FROM images WHERE image_id NOT IN "
+             "(SELECT image_id FROM splits WHERE split IN ('val', 'test'))")
     if split == "train_human":
         return f"{train} AND image_id IN ({human})"
     if split == "train_synthetic":
@@ -73,7 +74,8 @@ def _prepare(con, split: str) -> None:
     if split.startswith("train"):
         leak = con.execute(
             "SELECT count(*) FROM images i JOIN export_images e USING (image_id) WHERE i.file_key IN "
-            "(SELECT i2.file_key FROM splits s JOIN images i2 USING (image_id))").fetchall()[0][0]
+            "(SELECT i2.file_key FROM splits s JOIN images i2 USING (image_id) WHERE s.split IN ('val', 'test'))"
+        ).fetchall()[0][0]
         if leak:
             raise ExportError(f"{leak} {split} images share a file with val/test images; refusing to export")
     con.execute("""
@@ -102,7 +104,7 @@ ORDER BY e.int_id
 ANNOTATIONS_SQL = """
 SELECT x.annotation_id, x.ann_int_id, e.int_id AS image_int_id, i.width, i.height, c.int_id AS category_int_id,
        a.category_id, a.bbox_xyxy, a.iscrowd, a.mask_rle, a.source,
-       st.ignore3D, st.reasons, st.method, st.quality, st.candidate_id,
+       st.ignore3D, st.reasons, st.method, st.quality, st.candidate_id, st.score_total,
        cand.generator, cand.center_cam, cand.dimensions, cand.R_cam, cand.occlusion_ratio, cand.n_points,
        g.K_px AS K_work, g.working_width, g.working_height
 FROM export_ann x
@@ -111,7 +113,8 @@ JOIN export_image_ids e ON e.image_id = x.image_id
 JOIN images i ON i.image_id = x.image_id
 JOIN export_categories c ON c.category_id = x.category_id
 LEFT JOIN geometry g ON g.image_id = x.image_id
-LEFT JOIN (SELECT s.annotation_id, s.ignore3D, s.reasons, sel.method, sel.quality, sel.candidate_id
+LEFT JOIN (SELECT s.annotation_id, s.ignore3D, s.reasons, sel.method, sel.quality, sel.candidate_id,
+                  s.score_total
            FROM annotation_status s LEFT JOIN selected sel USING (annotation_id)
            WHERE s.annotation_id BETWEEN {lo_id} AND {hi_id}) st USING (annotation_id)
 LEFT JOIN final_candidates cand ON cand.candidate_id = st.candidate_id
@@ -128,7 +131,8 @@ SELECT x.annotation_id, x.ann_int_id, e.int_id AS image_int_id, i.width, i.heigh
        CASE WHEN o.gt_box3d IS NULL OR NOT o.gt_box3d.valid3D THEN 1 ELSE 0 END AS ignore3D,
        CASE WHEN o.gt_box3d IS NULL THEN ['no_ground_truth'] ELSE []::VARCHAR[] END AS reasons,
        'gt' AS method, NULL AS quality, CASE WHEN o.gt_box3d IS NOT NULL THEN 'gt' END AS candidate_id,
-       'ground_truth' AS generator, o.gt_box3d.center_cam AS center_cam, o.gt_box3d.dimensions AS dimensions,
+       CAST(NULL AS INTEGER) AS score_total, 'ground_truth' AS generator, o.gt_box3d.center_cam AS center_cam,
+       o.gt_box3d.dimensions AS dimensions,
        o.gt_box3d.R_cam AS R_cam, 1.0 - coalesce(o.gt_box3d.visibility, 1.0) AS occlusion_ratio,
        p.n_points, g.K_px AS K_work, g.working_width, g.working_height
 FROM export_ann x
@@ -272,7 +276,9 @@ def annotation_records(batch: pa.RecordBatch) -> Iterator[dict[str, Any]]:
             "segmentation_pts": _rle_area(r["mask_rle"], r["height"], r["width"]),
             "lidar_pts": int(r["n_points"]) if r["n_points"] is not None else -1, "depth_error": -1,
             "human_quality": r["quality"] if r["method"] == "human" else None,
-            "source_model": r["generator"], "datagen_id": r["annotation_id"], "source": r["source"],
+            "source_model": r["generator"], "selection_method": r["method"],
+            "score_total": int(r["score_total"]) if r["score_total"] is not None else -1,
+            "datagen_id": r["annotation_id"], "source": r["source"],
         }
         if n in proj:
             unclipped, clipped, behind, outside, corners = proj[n]

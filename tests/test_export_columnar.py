@@ -50,7 +50,8 @@ def test_export_is_byte_identical_to_the_reference(workspaces, tmp_path, name, f
 
 def test_export_is_byte_identical_with_depth_humans_splits_and_small_batches(workspaces, tmp_path, monkeypatch):
     from datagen.store import Workspace
-    from schemas import SelectionRow, rows_to_table
+    from schemas import rows_to_table
+    from schemas.selection import SelectionHumanRow as SelectionRow
 
     shutil.copytree(workspaces["masks"].root, tmp_path / "ws")
     ws = Workspace.open(tmp_path / "ws")
@@ -64,7 +65,7 @@ def test_export_is_byte_identical_with_depth_humans_splits_and_small_batches(wor
                          method="human", quality="unacceptable_3d"),
             SelectionRow(annotation_id=sel[-1]["annotation_id"], candidate_id=None, method="human",
                          quality="unacceptable_2d")]
-    ws.write_part("selections", "human-test.parquet", rows_to_table(SelectionRow, rows))
+    ws.write_part("selections_human", "human-test.parquet", rows_to_table(SelectionRow, rows))
     for mod in (exporter, reference):
         monkeypatch.setattr(mod, "BATCH", 5)
         monkeypatch.setattr(mod, "ANN_CHUNK", 12)

@@ -131,6 +131,19 @@ def test_screening_filters(bad, n_best, qualified, f1, f2):
     assert (s.reason is None) == qualified
 
 
+def test_batch_level_helpers_match_the_checks():
+    from datagen.human import batch_discarded, screening_passed
+
+    b, ts = main_batch("b1", 0)
+    assert not batch_discarded(ts, answer_main("a", "x", ts, 1))
+    assert batch_discarded(ts, answer_main("a", "x", ts, 2))
+    sb, st = screening_batch()
+    assert screening_passed(st, answer_screening("a", "x", st, F1_PASS_2, 5))
+    assert not screening_passed(st, answer_screening("a", "x", st, F1_FAIL_GOODFIT, 7))
+    # answers to tasks of another batch are left out
+    assert screening_passed(st, answer_screening("a", "x", st, F1_PASS_3, 7) + answer_main("a", "x", ts, 5))
+
+
 def test_answer_validation():
     t = task("t1", "b", 0, "regular")
     assert answer_problem(t, "A", "good_fit") is None

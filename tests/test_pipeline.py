@@ -58,7 +58,7 @@ def test_export_loads_under_omni3d_rules(workspaces, tmp_path):
     fields = {"id", "image_id", "category_id", "category_name", "valid3D", "bbox2D_tight", "bbox2D_proj",
               "bbox2D_trunc", "bbox3D_cam", "center_cam", "dimensions", "R_cam", "behind_camera", "visibility",
               "truncation", "segmentation_pts", "lidar_pts", "depth_error", "ignore3D", "ignore_reasons",
-              "human_quality", "source_model", "datagen_id"}
+              "human_quality", "source_model", "selection_method", "score_total", "datagen_id"}
     status = {r["annotation_id"]: r for r in ws.query("SELECT * FROM annotation_status").to_pylist()}
     n_valid = 0
     for a in data["annotations"]:

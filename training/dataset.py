@@ -42,7 +42,8 @@ from datagen.geometry import to_10d
 from training.encoding import encode_boxes
 from training.prompts import jitter_boxes, prompt_rng, sample_points
 
-__all__ = ["PER_BOX_KEYS", "Omni3DExportDataset", "collate", "load_depth_mm_npz"]
+__all__ = ["HUMAN_QUALITIES", "PER_BOX_KEYS", "SELECTION_METHODS", "Omni3DExportDataset", "collate",
+           "load_depth_mm_npz"]
 
 Mode = Literal["image", "prompt"]
 PromptKind = Literal["text", "box", "point"]
@@ -62,7 +63,15 @@ PER_BOX_KEYS: dict[str, float | bool | int] = {
     "prompt_boxes": 0.0,
     "prompt_points": 0.0,
     "prompt_labels": -1,
+    "selection_method": -1,
+    "human_quality": -1,
+    "score_total": -1,
 }
+
+# How each exported box was chosen (export field ``selection_method``) and the annotator's rating
+# (``human_quality``): items carry their index here, -1 when the export has none.
+SELECTION_METHODS = ("human", "vlm", "geometric", "policy")
+HUMAN_QUALITIES = ("good_fit", "acceptable", "unacceptable_3d", "unacceptable_2d")
 
 # Tolerance on |R^T R - I| for an exported R_cam to count as a rotation (exports round to ~1e-6).
 _ROT_TOL = 1e-3
@@ -135,6 +144,11 @@ class Omni3DExportDataset(Dataset):
             :func:`training.prompts.jitter_boxes`.
         encode_targets: add ``targets3d`` (N, 12), the WildDet3D encoding of each box relative to
             its ``boxes2d`` (zeros where ``valid3d`` is False).
+        selection_methods: only boxes chosen by these methods (``SELECTION_METHODS``: e.g.
+            ``("human",)`` trains on human-verified boxes only) count as 3D targets; the others are
+            kept as ignore regions (``ignore`` True, ``valid3d`` False). None: every method.
+        min_score_total: likewise, only boxes whose scorer total (export field ``score_total``) is at
+            least this count; boxes without a score are ignored when it is set.
 
     Item (image mode), N instances::
 
@@ -147,6 +161,9 @@ class Omni3DExportDataset(Dataset):
         category_ids (N,) int64; annotation_ids (N,) int64
         valid3d (N,) bool: the export's valid3D and a usable box (finite, z > 0, sizes > 0, R in SO(3))
         ignore (N,) bool: ignore3D == 1, or not valid3d
+        selection_method (N,) int64: index into SELECTION_METHODS of how the box was chosen, -1 unknown
+        human_quality (N,) int64: index into HUMAN_QUALITIES of the annotator's rating, -1 none
+        score_total (N,) int64: the scorer's total (0..11) of the exported box, -1 none
 
     Rows without a usable 3D box carry the placeholder center 0, dims 1, R = I (boxes3d identity
     quaternion) so no NaN reaches a loss; mask them with ``valid3d`` / ``ignore``.
@@ -170,6 +187,8 @@ class Omni3DExportDataset(Dataset):
         box_noise_frac: float = 0.1,
         max_box_noise_px: float = 20.0,
         encode_targets: bool = True,
+        selection_methods: Sequence[str] | None = None,
+        min_score_total: int | None = None,
     ) -> None:
         if mode not in ("image", "prompt"):
             raise ValueError(f"mode must be 'image' or 'prompt', got {mode!r}")
@@ -177,6 +196,11 @@ class Omni3DExportDataset(Dataset):
             raise ValueError(f"prompt must be 'text', 'box' or 'point', got {prompt!r}")
         if num_points < 1:
             raise ValueError("num_points must be >= 1")
+        unknown = sorted(set(selection_methods or ()) - set(SELECTION_METHODS))
+        if unknown:
+            raise ValueError(f"unknown selection methods {unknown}; choose from {', '.join(SELECTION_METHODS)}")
+        self.selection_methods = tuple(selection_methods) if selection_methods is not None else None
+        self.min_score_total = min_score_total
         self.export_dir = Path(export_dir)
         self.split = split
         self.mode = mode
@@ -244,6 +268,18 @@ class Omni3DExportDataset(Dataset):
             segs.append(json.dumps(seg) if seg else "")
             if x.get("category_name") and int(x["category_id"]) not in self.category_names:
                 self.category_names[int(x["category_id"])] = str(x["category_name"])
+        self.ann_method = np.array([SELECTION_METHODS.index(x["selection_method"])
+                                    if x.get("selection_method") in SELECTION_METHODS else -1 for x in a], np.int64)
+        self.ann_quality = np.array([HUMAN_QUALITIES.index(x["human_quality"])
+                                     if x.get("human_quality") in HUMAN_QUALITIES else -1 for x in a], np.int64)
+        self.ann_score = np.array([int(x["score_total"]) if x.get("score_total") is not None else -1 for x in a],
+                                  np.int64)
+        self.ann_ignore_reasons = [tuple(x.get("ignore_reasons") or ()) for x in a]
+        if self.selection_methods is not None:
+            keep = np.isin(self.ann_method, [SELECTION_METHODS.index(m) for m in self.selection_methods])
+            valid3d &= keep
+        if self.min_score_total is not None:
+            valid3d &= self.ann_score >= self.min_score_total
         self.ann_center, self.ann_dims, self.ann_R = center, dims, R
         self.ann_valid3d = valid3d
         self.ann_ignore = ignore3d | ~valid3d
@@ -317,6 +353,9 @@ class Omni3DExportDataset(Dataset):
             "annotation_ids": torch.from_numpy(self.ann_ids[rows]),
             "valid3d": torch.from_numpy(self.ann_valid3d[rows]),
             "ignore": torch.from_numpy(self.ann_ignore[rows]),
+            "selection_method": torch.from_numpy(self.ann_method[rows]),
+            "human_quality": torch.from_numpy(self.ann_quality[rows]),
+            "score_total": torch.from_numpy(self.ann_score[rows]),
         }
 
     def _add_prompts(self, item: dict[str, Any], i: int, cat: int, rows: np.ndarray) -> None:

@@ -83,7 +83,9 @@ def split_images_sql(split: str) -> str:
         return f"SELECT image_id FROM splits WHERE split = '{split}'"
     if split == "all":
         return "SELECT image_id FROM images"
-    train = "SELECT image_id FROM images WHERE image_id NOT IN (SELECT image_id FROM splits)"
+    # human_pool images (the annotators' subset, `sample --split human_pool`) are train images.
+    train = ("SELECT image_id FROM images WHERE image_id NOT IN "
+             "(SELECT image_id FROM splits WHERE split IN ('val', 'test'))")
     if split == "train_human":
         return f"{train} AND image_id IN ({human})"
     if split == "train_synthetic":
@@ -96,7 +98,8 @@ def _prepare(con, split: str) -> None:
     if split.startswith("train"):
         leak = con.execute(
             "SELECT count(*) FROM images i JOIN export_images e USING (image_id) WHERE i.file_key IN "
-            "(SELECT i2.file_key FROM splits s JOIN images i2 USING (image_id))").fetchall()[0][0]
+            "(SELECT i2.file_key FROM splits s JOIN images i2 USING (image_id) WHERE s.split IN ('val', 'test'))"
+        ).fetchall()[0][0]
         if leak:
             raise ExportError(f"{leak} {split} images share a file with val/test images; refusing to export")
     con.execute("""
@@ -138,7 +141,7 @@ ANNOTATIONS_SQL = """
 SELECT x.annotation_id, x.ann_int_id, x.image_int_id, x.category_int_id,
        a.category_id, a.bbox_xyxy, a.iscrowd, a.mask_rle, a.source,
        st.ignore3D, st.reasons, st.selection_method AS method, st.quality, st.selected_candidate_id AS candidate_id,
-       cand.generator, cand.center_cam, cand.dimensions, cand.R_cam, cand.occlusion_ratio, cand.n_points
+       st.score_total, cand.generator, cand.center_cam, cand.dimensions, cand.R_cam, cand.occlusion_ratio, cand.n_points
 FROM export_ann x
 JOIN annotations a USING (annotation_id)
 LEFT JOIN (SELECT * FROM annotation_status s WHERE s.annotation_id BETWEEN {lo_id} AND {hi_id}) st
@@ -157,7 +160,8 @@ SELECT x.annotation_id, x.ann_int_id, x.image_int_id, x.category_int_id,
        CASE WHEN o.gt_box3d IS NULL OR NOT o.gt_box3d.valid3D THEN 1 ELSE 0 END AS ignore3D,
        CASE WHEN o.gt_box3d IS NULL THEN ['no_ground_truth'] ELSE []::VARCHAR[] END AS reasons,
        'gt' AS method, NULL AS quality, CASE WHEN o.gt_box3d IS NOT NULL THEN 'gt' END AS candidate_id,
-       'ground_truth' AS generator, o.gt_box3d.center_cam AS center_cam, o.gt_box3d.dimensions AS dimensions,
+       CAST(NULL AS INTEGER) AS score_total, 'ground_truth' AS generator, o.gt_box3d.center_cam AS center_cam,
+       o.gt_box3d.dimensions AS dimensions,
        o.gt_box3d.R_cam AS R_cam, 1.0 - coalesce(o.gt_box3d.visibility, 1.0) AS occlusion_ratio,
        p.n_points
 FROM export_ann x
@@ -336,6 +340,8 @@ class _AnnotationColumns:
     lidar_pts: np.ndarray
     human_quality: list
     source_model: list
+    selection_method: list
+    score_total: np.ndarray
     datagen_id: list
     source: list
     center_cam: np.ndarray
@@ -449,7 +455,8 @@ def annotation_columns(batch: pa.RecordBatch, images: _ImageGeometry) -> _Annota
         category_id=_ints(c("category_int_id"), -1), category_name=category_name, bbox2D_tight=tight,
         tight_missing=tight_missing, segmentation_pts=seg, lidar_pts=lidar,
         human_quality=[q if m == "human" else None for q, m in zip(c("quality").to_pylist(), method, strict=True)],
-        source_model=c("generator").to_pylist(), datagen_id=c("annotation_id").to_pylist(),
+        source_model=c("generator").to_pylist(), selection_method=method, score_total=_ints(c("score_total"), -1),
+        datagen_id=c("annotation_id").to_pylist(),
         source=c("source").to_pylist(), center_cam=center, dimensions=dims, R_cam=R, bbox3D_cam=corners,
         bbox2D_proj=proj, bbox2D_trunc=trunc, behind_camera=behind, truncation=outside, visibility=visibility,
         valid3D=~ignore, ignore_reasons=reasons, bbox=coco_bbox, area=coco_area, iscrowd=iscrowd.astype(np.int64),
@@ -548,6 +555,7 @@ def annotation_json(cols: _AnnotationColumns) -> pa.Array:
         ("bbox2D_tight", _tight_texts(cols)), ("segmentation_pts", _json_numbers(cols.segmentation_pts)),
         ("lidar_pts", _json_numbers(cols.lidar_pts)), ("depth_error", b"-1"),
         ("human_quality", _json_strings(cols.human_quality)), ("source_model", _json_strings(cols.source_model)),
+        ("selection_method", _json_strings(cols.selection_method)), ("score_total", _json_numbers(cols.score_total)),
         ("datagen_id", _json_strings(cols.datagen_id)), ("source", _json_strings(cols.source)),
         ("center_cam", _json_numbers(cols.center_cam)), ("dimensions", _json_numbers(cols.dimensions)),
         ("R_cam", _json_numbers(cols.R_cam)), ("bbox3D_cam", _json_numbers(cols.bbox3D_cam)),

@@ -28,6 +28,7 @@ from datagen.human.rules import (
     RuleError,
     ScreeningResult,
     answer_problem,
+    batch_discarded,
     first_judgements,
     flags_unacceptable,
     gold_check,
@@ -35,6 +36,7 @@ from datagen.human.rules import (
     latest_assignments,
     review_assignment,
     screening_check,
+    screening_passed,
     task_letters,
 )
 from datagen.human.taskdir import FORBIDDEN_WORDS, TaskDir, TaskDirError, leaks, manifest
@@ -54,6 +56,7 @@ __all__ = [
     "TaskDir",
     "TaskDirError",
     "answer_problem",
+    "batch_discarded",
     "append_assignments",
     "append_judgements",
     "append_rows",
@@ -72,5 +75,6 @@ __all__ = [
     "read_state",
     "review_assignment",
     "screening_check",
+    "screening_passed",
     "task_letters",
 ]

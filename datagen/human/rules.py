@@ -150,6 +150,19 @@ def screening_check(judgements: Iterable[Any], tasks: Mapping[str, Any],
                            filter2=correct >= min_best_correct)
 
 
+def screening_passed(tasks: Iterable[Any], answers: Iterable[Any]) -> bool:
+    """The screening rule for one screening batch: ``tasks`` its task rows, ``answers`` the annotator's
+    judgements (rows with task_id, choice, quality; answers to other tasks are left out)."""
+    by_id = {_f(t, "task_id"): t for t in tasks}
+    return screening_check([a for a in answers if _f(a, "task_id") in by_id], by_id).qualified
+
+
+def batch_discarded(tasks: Iterable[Any], answers: Iterable[Any], fail_limit: int = GOLD_FAIL_LIMIT) -> bool:
+    """The gold rule for one main batch: True when the annotator failed >= ``fail_limit`` of its gold tasks."""
+    by_id = {_f(t, "task_id"): t for t in tasks}
+    return gold_check([a for a in answers if _f(a, "task_id") in by_id], by_id, fail_limit).discarded
+
+
 # -- review of one assignment ---------------------------------------------------------------------
 @dataclass(frozen=True)
 class Review:
