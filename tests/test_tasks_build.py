@@ -211,3 +211,24 @@ def test_export_carries_provenance_and_training_filters_on_it(built, tmp_path):
     assert item["selection_method"].shape == item["category_ids"].shape
     with pytest.raises(ValueError, match="unknown selection methods"):
         Omni3DExportDataset(tmp_path / "e", "all", load_depth=False, selection_methods=("humans",))
+
+
+def test_default_batches_are_50_plus_5_and_keep_images_together():
+    """The paper's batch: 50 regular tasks + 5 gold (the [tasks] defaults); packing keeps every batch full
+    but the last, and an image's annotations in one batch whenever they fit in the room left."""
+    import numpy as np
+
+    from datagen.human.build import TasksConfig, _pack
+
+    cfg = TasksConfig()
+    assert (cfg.batch_size, cfg.gold, cfg.gold_fail_limit, cfg.screening_bad, cfg.screening_best) == (50, 5, 2, 3, 7)
+    rng = np.random.default_rng(0)
+    images = [(f"img{i}", [f"a{i}-{k}" for k in range(int(rng.integers(1, 13)))]) for i in range(40)]
+    bins = _pack(images, cfg.batch_size)
+    n = sum(len(a) for _, a in images)
+    assert [len(b) for b in bins] == [50] * (n // 50) + ([n % 50] if n % 50 else [])
+    assert sorted(x for b in bins for x in b) == sorted(x for _, a in images for x in a)
+    where = {x: i for i, b in enumerate(bins) for x in b}
+    split = [i for i, a in images if len({where[x] for x in a}) > 1]
+    assert all(len({where[x] for x in a}) <= 2 for _, a in images)
+    assert len(split) <= len(bins)  # at most one image split per batch boundary
