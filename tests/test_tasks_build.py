@@ -52,9 +52,15 @@ def test_batches_and_tasks(built):
     batches = sorted(read_rows(ws, "task_batches"), key=lambda b: b["position"])
     main = [b for b in batches if b["kind"] == "main"]
     assert len(main) == len(rep["batches"]) >= 2
-    assert all(b["n_tasks"] == 12 and b["n_gold"] == 2 for b in main[:-1])
-    assert main[-1]["n_gold"] == 2 and 3 <= main[-1]["n_tasks"] <= 12
+    assert all(b["n_gold"] == 2 for b in main)
+    # batches never mix splits; within a split every batch is full (10 + 2) but the last
+    assert {b["split"] for b in main} == set(SPLITS.split(","))
+    for sp in SPLITS.split(","):
+        sizes = [b["n_tasks"] for b in main if b["split"] == sp]
+        assert sizes[:-1] == [12] * (len(sizes) - 1) and 3 <= sizes[-1] <= 12, (sp, sizes)
     tasks = read_rows(ws, "tasks")
+    by_batch = {b["batch_id"]: b["split"] for b in main}
+    assert all(t["split"] == by_batch[t["batch_id"]] for t in tasks if t["role"] in ("regular", "gold"))
     regular = [t for t in tasks if t["role"] == "regular"]
     # one task per annotation of the splits with a candidate after cap (all filters passed)
     expect = {r["annotation_id"] for r in ws.query(f"""

@@ -6,14 +6,14 @@ shuffled with the seed (``rng_for(seed, "letters:" + annotation_id)``), so a let
 colour never tells the generator. An annotation that already has a task gets no second one: a
 rebuild adds only new annotations, in new batches.
 
-Batches: ``batch_size`` regular tasks, one image's annotations kept together where they fit (the room
-left in a batch takes the next image in seeded order that fits whole, else the next one is split), plus
-``gold`` gold tasks shuffled in (every batch full but the last). A gold task shows only known-bad boxes:
-the reference box of another image's object (its ground truth when it has one, else its selected
-candidate) perturbed until clearly wrong — moved sideways or along the viewing ray, scaled, squashed or
-turned about gravity, repeated until its 3D IoU with the reference is below ``GOLD_MAX_IOU`` (0.15) and
-its projection still overlaps the image. As many boxes as a regular task of the batch shows (drawn from
-them).
+Batches: ``batch_size`` regular tasks of one split, one image's annotations kept together where they fit
+(the room left in a batch takes the next image in seeded order that fits whole, else the next one is
+split), plus ``gold`` gold tasks shuffled in (every batch full but the last of each split). A gold task
+shows only known-bad boxes: the reference box of another image's object (its ground truth when it has
+one, else its selected candidate) perturbed until clearly wrong — moved sideways or along the viewing
+ray, scaled, squashed or turned about gravity, repeated until its 3D IoU with the reference is below
+``GOLD_MAX_IOU`` (0.15) and its projection still overlaps the image. As many boxes as a regular task of
+the batch shows (drawn from them).
 
 Screening batches (``build_screening``): from workspaces with ground truth, 3 known-bad tasks (every
 shown box has 3D IoU < 0.3 with the GT: the object's own candidates when all are, else perturbed GT
@@ -407,10 +407,13 @@ WHERE list_contains(?, s.split) ORDER BY o.annotation_id""", [splits]).to_pylist
         regular[aid] = Planned(f"t{_h('task', cfg.seed, aid)}", "regular", o["split"], ws, o["image_id"], aid,
                                o["category_id"], [float(v) for v in o["bbox_xyxy"]], boxes)
     by_image: dict[str, list[str]] = {}
+    split_of: dict[str, str] = {}
     for o in todo:
         by_image.setdefault(o["image_id"], []).append(o["annotation_id"])
+        split_of[o["image_id"]] = o["split"]
     images = sorted(by_image.items(), key=lambda kv: (_h("image", cfg.seed, kv[0]), kv[0]))
-    bins = _pack(images, cfg.batch_size)
+    # Batches never mix splits (pass rates are reported per split): each split is packed on its own.
+    bins = [b for sp in splits for b in _pack([im for im in images if split_of[im[0]] == sp], cfg.batch_size)]
 
     gold_pool = _gold_sources(ws)
     batches = []
@@ -421,7 +424,7 @@ WHERE list_contains(?, s.split) ORDER BY o.annotation_id""", [splits]).to_pylist
         rng = rng_for(cfg.seed, f"order:{bid}")
         allt = ts + golds
         allt = [allt[i] for i in rng.permutation(len(allt))]
-        split = ",".join(sorted({t.split for t in ts}))
+        split = ts[0].split  # one split per batch
         for g in golds:
             g.split = split
         batches.append((bid, "main", split, allt, len(golds)))
