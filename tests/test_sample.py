@@ -308,3 +308,31 @@ def test_config_rejects_bad_shares():
         SampleConfig(source_shares={"coco": 0.5})
     with pytest.raises(ValueError, match="increasing"):
         SampleConfig(depth_edges_m=[10.0, 5.0, 100.0])
+
+
+def test_human_pool_balances_over_present_sources(tmp_path):
+    """human_pool: drawn by the same sampler from the files val/test left, with equal source shares over
+    every source present (V3Det included) unless human_pool_source_shares says otherwise; categories
+    covered once (human_pool_min_per_category 1), so the long tail does not outgrow the budget."""
+    ws, _ = make_sampling_workspace(tmp_path / "ws", seed=1, scenes=False)
+    sets = ["sample.val_images=300", "sample.test_images=300", "sample.human_pool_images=600"]
+    sample_splits(ws, ws.config(sets))
+    rep = sample_splits(ws, ws.config(sets), splits=("human_pool",))
+    hp = rep.split("human_pool")
+    assert set(hp.sources) == {"coco", "lvis", "objects365", "v3det"}
+    for src, (got, want) in hp.sources.items():
+        assert want == pytest.approx(0.25) and abs(got - want) < 0.05, (src, got)
+    assert hp.phases.get("patch", 0) == 0 and 600 <= hp.n_files <= 610
+    assert rep.pool_files > 0 and "kept existing split val" in rep.format_report()
+    assert split_problems(ws) == []  # disjoint by file from val and test
+    vt = ws.query("SELECT split, count(*) AS n FROM splits GROUP BY 1").to_pylist()
+    assert {r["split"] for r in vt} == {"val", "test", "human_pool"}
+    # given shares: only those sources, near their targets
+    rep = sample_splits(ws, ws.config([*sets, "sample.human_pool_source_shares={coco = 0.25, objects365 = 0.75}"]),
+                        splits=("human_pool",))
+    hp = rep.split("human_pool")
+    assert set(hp.sources) == {"coco", "objects365"}
+    assert abs(hp.sources["objects365"][0] - 0.75) < 0.1
+    src = ws.query("SELECT DISTINCT a.source FROM annotations a JOIN splits s USING (image_id) "
+                   "WHERE s.split = 'human_pool' AND a.source = 'v3det'").num_rows
+    assert src == 0

@@ -69,6 +69,10 @@ class SampleConfig(Section):
     human_pool_source_shares: dict[str, float] | None = Field(
         None, description="target source shares of human_pool; default: equal shares over the sources "
         "present in the workspace (its pool is every such source, V3Det included)")
+    human_pool_min_per_category: int = Field(
+        1, ge=1, description="files per category human_pool's patching aims for: it is a training subset, not "
+        "an evaluation split, so each category once (the cover phase) and then the balanced fill; val/test's "
+        "min_per_category of 3 would let a long tail (V3Det) outgrow the budget and the source shares")
     depth_edges_m: list[float] = Field(
         [10.0, 35.0, 100.0], description="depth bin edges, metres (bins: < e0, [e0, e1), ..., >= last)"
     )
@@ -128,6 +132,7 @@ class SplitSummary:
     depth: dict[str, tuple[float, float]]
     sources: dict[str, tuple[float, float]]
     n_scenes: int | None = None
+    min_per_category: int = 3  # the patching goal this split was drawn with (human_pool has its own)
 
 
 @dataclass
@@ -154,8 +159,8 @@ class SampleReport:
         for name, n in sorted(self.kept.items()):
             why = f" (it has {self.tasked[name]} annotator tasks: never redrawn)" if name in self.tasked else ""
             lines.append(f"kept existing split {name}: {n} images{why}")
-        k = self.min_per_category
         for s in self.splits:
+            k = s.min_per_category
             phases = ", ".join(f"{p} {s.phases.get(p, 0)}" for p in PHASES)
             lines.append("")
             lines.append(f"[{s.split}] {s.n_files} files / budget {s.budget} ({s.n_images} image rows; {phases});"
@@ -496,7 +501,7 @@ def _human_pool_section(ws: Workspace, cfg: SampleConfig) -> SampleConfig:
     if shares is None:
         present = [r["source"] for r in ws.query("SELECT DISTINCT source FROM objects ORDER BY 1").to_pylist()]
         shares = {src: 1.0 / len(present) for src in present} if present else dict(cfg.source_shares)
-    return cfg.model_copy(update={"source_shares": shares})
+    return cfg.model_copy(update={"source_shares": shares, "min_per_category": cfg.human_pool_min_per_category})
 
 
 def sample_splits(
@@ -554,6 +559,8 @@ def sample_splits(
                     con.close()
                 pool = _load_pool(ws, scfg, seed, pa.concat_tables([fixed, new_rows.cast(fixed.schema)]))
                 available = np.ones(pool.n_groups, dtype=bool)
+                if not pool_files:  # only human_pool drawn: the report's pool figures are its pool's
+                    pool_files, pool_anns, excluded = pool.n_groups, len(pool.ann_group), pool.excluded_files
             elif pool is None:
                 pool = _load_pool(ws, cfg, seed, fixed)
                 available = np.ones(pool.n_groups, dtype=bool)
@@ -578,7 +585,7 @@ def sample_splits(
             in_split = s.chosen[pool.ann_group] > 0
             n_ann_cat = np.bincount(pool.ann_cat[in_split], minlength=len(pool.categories))
             present = np.flatnonzero(s.cat_files > 0)
-            rare = s.cat_files[present] < cfg.min_per_category
+            rare = s.cat_files[present] < scfg.min_per_category
             cat_tables.append(columns_to_table(SplitCategoryRow, {
                 "split": [split] * len(present), "category_id": pool.categories[present].tolist(),
                 "n_images": s.cat_files[present].astype(np.int64), "n_annotations": n_ann_cat[present].astype(np.int64),
@@ -589,7 +596,8 @@ def sample_splits(
                 split=split, budget=budget, n_files=len(picked), n_images=0, n_annotations=int(s.depth.sum()),
                 phases={name: int((s.chosen == code).sum()) for code, name in enumerate(PHASES, start=1)},
                 n_pool_categories=int((s.cat_avail > 0).sum()), n_categories=len(present), n_rare=int(rare.sum()),
-                n_short_in_pool=int(((s.cat_avail > 0) & (s.cat_avail < cfg.min_per_category)).sum()),
+                n_short_in_pool=int(((s.cat_avail > 0) & (s.cat_avail < scfg.min_per_category)).sum()),
+                min_per_category=scfg.min_per_category,
                 depth={lab: (float(s.depth[b] / tot), float(cfg.depth_shares[b])) for b, lab in enumerate(labels)},
                 sources={src: (float(s.source[k] / tot), float(scfg.source_shares[src]))
                          for k, src in enumerate(sources)},
