@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -273,14 +274,22 @@ def run(
     = False,
     as_json: JsonOpt = False,
     wait: WaitOpt = False,
+    offline: Annotated[bool, typer.Option(
+        "--offline", help="LLM/VLM stages answer from the cache only; a stage with misses lists them and fails, "
+        "writing nothing")] = False,
 ) -> None:
     """Run pipeline stages; finished shards with the same config are skipped.
 
     Examples: datagen run -w ws --stage candidates ; datagen run -w ws --until rules ;
-    datagen run -w ws --all --executor ray --ray-address auto ; datagen run -w ws --until rules --plan --json
+    datagen run -w ws --all --executor ray --ray-address auto ; datagen run -w ws --until rules --plan --json ;
+    datagen run -w ws --all --offline
     """
     from datagen.engine.graph import upstream_closure
     from datagen.engine.planner import pipeline_order, until_closure
+    from datagen.vlm.calls import OFFLINE_ENV
+
+    if offline:
+        os.environ[OFFLINE_ENV] = "1"  # read by the LLM/VLM stages, here and in worker processes
 
     ws = _open(workspace)
     try:

@@ -159,9 +159,9 @@ f AS (SELECT annotation_id, candidate_id, bool_and(passed) AS ok,
       FROM filter_results WHERE candidate_id IS NOT NULL GROUP BY annotation_id, candidate_id),
 af AS (SELECT annotation_id, list(DISTINCT filter) AS failed
        FROM filter_results WHERE candidate_id IS NULL AND NOT passed GROUP BY annotation_id),
-sc AS (SELECT candidate_id, min(total) FILTER (WHERE scorer = 'vlm') AS total_vlm,
+sc AS (SELECT annotation_id, candidate_id, min(total) FILTER (WHERE scorer = 'vlm') AS total_vlm,
               min(total) FILTER (WHERE scorer = 'geometric') AS total_geometric
-       FROM candidate_scores GROUP BY candidate_id),
+       FROM candidate_scores GROUP BY annotation_id, candidate_id),
 per_ann AS (
   SELECT o.annotation_id, o.image_id, o.category_id, count(c.candidate_id) AS n_candidates,
          count(c.candidate_id) FILTER (WHERE coalesce(f.ok, true)) AS n_surviving,
@@ -176,7 +176,7 @@ j AS (
          CASE WHEN s.method = 'geometric' THEN coalesce(sc.total_geometric, sc.total_vlm)
               ELSE coalesce(sc.total_vlm, sc.total_geometric) END AS score_total
   FROM per_ann p LEFT JOIN selected s USING (annotation_id) LEFT JOIN af USING (annotation_id)
-  LEFT JOIN sc ON sc.candidate_id = s.candidate_id)
+  LEFT JOIN sc ON sc.annotation_id = p.annotation_id AND sc.candidate_id = s.candidate_id)
 SELECT annotation_id, image_id, category_id, n_candidates, n_surviving,
        sel_cand AS selected_candidate_id, method AS selection_method, quality,
        CAST(score_total AS INTEGER) AS score_total,

@@ -28,7 +28,7 @@ from schemas.geometry import GeometryRow
 from schemas.loads import BackendLoadRow
 from schemas.priors import PriorOrigin, SizeClass, SizePriorRow  # noqa: F401
 from schemas.sampling import SplitCategoryRow  # noqa: F401
-from schemas.scoring import CandidateScoreRow, ScorerName
+from schemas.scoring import CandidateScoreRow, ScorerName, VlmReplyRow
 from schemas.selection import (
     Quality,
     SelectionHumanRow,
@@ -51,6 +51,7 @@ __all__ = [
     "SelectionVlmRow",
     "CandidateScoreRow",
     "ScorerName",
+    "VlmReplyRow",
     "SplitRow",
     "CandidateRow",
     "FilterResultRow",

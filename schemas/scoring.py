@@ -48,3 +48,19 @@ class CandidateScoreRow(Row):
         if self.total != s:
             raise ValueError(f"total {self.total} is not the sum of the six criteria ({s})")
         return self
+
+
+class VlmReplyRow(Row):
+    """One VLM verdict of a filter stage (``depicted``: per annotation, ``composite``: per image), with the
+    model and prompt version that gave it; ``model`` = ``seam_precheck`` where the CPU pre-check answered."""
+
+    table_name = "vlm_replies"
+    primary_key = ("stage", "key")
+
+    stage: str
+    key: str = Field(description="annotation_id (depicted) or image_id (composite)")
+    image_id: str
+    model: str
+    prompt_version: str | None
+    reply: str = Field(description="the reply (JSON text)")
+    cached: bool = Field(False, description="answered from the LLM cache")

@@ -319,6 +319,8 @@ REPLACED_KEYS = {
     # measured quality, the evaluation-only tight_pca_baseline runs only where listed
     "select": {"generator_priority"},
     "candidates": {"generators"},
+    # issue 16: a VLM counts as configured only when a base_url is set; the shipped default is empty
+    "vlm": {"base_url"},
 }
 
 

@@ -215,9 +215,13 @@ class TableStage(Stage):
 
 @dataclass
 class TableOutcome:
+    """What a table stage did. ``message`` is recorded with its run (``stage_runs.message``), e.g.
+    ``skipped: no VLM configured ...`` for a stage with nothing to call."""
+
     rows: int
     errors: int = 0
     summary: dict[str, Any] = field(default_factory=dict)
+    message: str | None = None
 
 
 # -- seeding ---------------------------------------------------------------------------------------

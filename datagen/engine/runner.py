@@ -113,7 +113,7 @@ def _run_stages(ws: Workspace, stages: list[str], overrides: list[str], config, 
                         failed_shards[name] = {TABLE_SHARD}
                         continue
                     record_run(ws, name, TABLE_SHARD, "ok", key, outcome.rows, outcome.errors,
-                               time.perf_counter() - t0, None)
+                               time.perf_counter() - t0, outcome.message)
                     rep.shards_run, rep.rows, rep.errors, rep.summary = 1, outcome.rows, outcome.errors, outcome.summary
                 rep.shards_skipped = 1 - len(todo) if not rep.shards_failed else 0
             else:

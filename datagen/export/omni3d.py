@@ -5,6 +5,7 @@ train — ``train_human`` when any of its annotations has a human selection, els
 — and ``all`` is everything. An image in val/test never appears in a train split: images are keyed
 by file identity, and the exporter checks the file keys of train against val/test again.
 
+Images the ``composite`` filter removed (several sub-images in one) are left out of every split.
 Every liftable object of an exported image is written. One whose ``annotation_status`` says
 ignore3D (no surviving candidate, or rated unacceptable), or that Omni3D's own ``is_ignore`` rules
 would drop, is exported with its real 2D box, ``valid3D: false``, ``ignore3D: 1`` and its reasons,
@@ -75,19 +76,26 @@ class ExportReport:
     files: list[str] = field(default_factory=list)
 
 
+# Images the composite filter removed (made of several sub-images): left out of every split.
+COMPOSITE_IMAGES_SQL = "SELECT DISTINCT image_id FROM filter_results WHERE filter = 'composite' AND NOT passed"
+
+
 def split_images_sql(split: str) -> str:
-    """SQL selecting (image_id) of one split."""
+    """SQL selecting (image_id) of one split; never an image the ``composite`` filter removed."""
     human = "SELECT DISTINCT o.image_id FROM selections s JOIN objects o USING (annotation_id) WHERE s.method = 'human'"
     if split in ("val", "test"):
-        return f"SELECT image_id FROM splits WHERE split = '{split}'"
-    if split == "all":
-        return "SELECT image_id FROM images"
-    train = "SELECT image_id FROM images WHERE image_id NOT IN (SELECT image_id FROM splits)"
-    if split == "train_human":
-        return f"{train} AND image_id IN ({human})"
-    if split == "train_synthetic":
-        return f"{train} AND image_id NOT IN ({human})"
-    raise ExportError(f"unknown split {split!r}; choose one of {', '.join(SPLITS)}")
+        sql = f"SELECT image_id FROM splits WHERE split = '{split}'"
+    elif split == "all":
+        sql = "SELECT image_id FROM images"
+    else:
+        train = "SELECT image_id FROM images WHERE image_id NOT IN (SELECT image_id FROM splits)"
+        if split == "train_human":
+            sql = f"{train} AND image_id IN ({human})"
+        elif split == "train_synthetic":
+            sql = f"{train} AND image_id NOT IN ({human})"
+        else:
+            raise ExportError(f"unknown split {split!r}; choose one of {', '.join(SPLITS)}")
+    return f"SELECT image_id FROM ({sql}) WHERE image_id NOT IN ({COMPOSITE_IMAGES_SQL})"
 
 
 def _prepare(con, split: str) -> None:

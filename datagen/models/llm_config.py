@@ -68,5 +68,6 @@ def llm_defaults() -> LLMEndpointConfig:
 
 
 def vlm_defaults() -> LLMEndpointConfig:
-    """Defaults of the [vlm] section: a vision-language model that scores rendered candidates."""
-    return LLMEndpointConfig(model="Qwen3.5-9B")
+    """Defaults of the [vlm] section: a vision-language model for the VLM stages; no base_url (a VLM
+    counts as configured only when one is set)."""
+    return LLMEndpointConfig(base_url="", model="Qwen3.5-9B")

@@ -9,9 +9,6 @@ from here for installs whose entry points still point at this module.
 
 from __future__ import annotations
 
-from datagen.models.base import (
-    Scorer,
-)
 from datagen.models.detany3d import DetAny3dGenerator
 from datagen.models.labelany3d import LabelAny3dGenerator
 from datagen.models.mood3d import Mood3dGenerator
@@ -28,9 +25,4 @@ from datagen.models.moge2 import MoGe2Depth  # noqa: E402,F401
 from datagen.models.perspectivefields import PerspectiveFieldsGravity  # noqa: E402,F401
 from datagen.models.realesrgan import RealEsrganSuperRes  # noqa: E402,F401
 from datagen.models.wildcamera import WildCameraIntrinsics  # noqa: E402,F401
-
-
-class VlmScorer(Scorer):
-    name = "vlm"
-    description = "six-criteria VLM scoring (paper: fine-tuned Molmo2); not written yet"
-    implemented = False
+from datagen.vlm.scoring import VlmScorer  # noqa: E402,F401  (written: entry points of older installs)

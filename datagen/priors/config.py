@@ -12,7 +12,7 @@ from typing import Literal
 
 from pydantic import Field, field_validator
 
-from datagen.config import Section, register_section
+from datagen.config import HttpUrlOrEmpty, Section, register_section
 from datagen.models.llm_config import LLMEndpointConfig, vlm_defaults
 
 PROMPT_VERSION = "v1"
@@ -74,8 +74,15 @@ class LLMSection(LLMEndpointConfig):
 
 
 class VLMSection(LLMEndpointConfig):
-    """Vision-language model endpoint that scores rendered candidates: OpenAI, vLLM, SGLang, Ollama."""
+    """Vision-language model endpoint of the VLM stages (depicted, composite, vlm_score): OpenAI, vLLM,
+    SGLang, Ollama. Configured only when base_url is set (here or DATAGEN_VLM_BASE_URL): the shipped
+    default is empty, so the VLM stages are skipped and the pipeline runs offline."""
 
+    base_url: HttpUrlOrEmpty = Field(
+        vlm_defaults().base_url,
+        description="OpenAI-compatible API root, http(s)://host[:port][/path]; empty (the default) = no VLM "
+        "configured: the VLM stages are recorded as skipped",
+    )
     model: str = Field(vlm_defaults().model, description="model name sent in every request")
 
 

@@ -15,6 +15,7 @@ from datagen.priors.config import PriorsConfig
 from datagen.priors.estimate import estimate_priors, vocabulary
 from datagen.priors.table import PART_OF_ORIGIN, effective_priors, load_builtin_priors, priors_digest
 from datagen.store import Workspace
+from datagen.vlm.calls import offline_mode
 from schemas import PriorOrigin
 
 
@@ -29,7 +30,7 @@ def gather_priors(ws: Workspace, config: Config) -> TableOutcome:
     errors = 0
     if cfg.backend == "llm":
         # New LLM priors under an unchanged key (e.g. `run --force priors`) must still redo `sizes`.
-        report = estimate_priors(ws, config, offline=cfg.offline, progress=False)
+        report = estimate_priors(ws, config, offline=cfg.offline or offline_mode(), progress=False)
         errors = len(report.failed)
         lines += report.lines
         if report.breaker:
