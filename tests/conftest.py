@@ -32,3 +32,14 @@ def workspaces(scenes, tmp_path_factory):
         assert report.ok, [f for s in report.stages for f in s.failures]
         out[name] = ws
     return out
+
+
+@pytest.fixture(scope="session")
+def vlm_workspace(tmp_path_factory):
+    """A smaller processed workspace (6 `--preset eval` scenes, masks) for the VLM stages' tests, which
+    copy it and paint or craft on the copy."""
+    root = tmp_path_factory.mktemp("vlm_ws")
+    generate_scenes(root / "scenes", 6, SEED, preset="eval")
+    ws, report = build_workspace(root / "ws", root / "scenes", overrides=DEMO_OVERRIDES, workers=2)
+    assert report.ok, [f for s in report.stages for f in s.failures]
+    return ws

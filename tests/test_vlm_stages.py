@@ -64,11 +64,11 @@ def scores_from_crop(img: np.ndarray) -> dict:
     red = _bbox(np.abs(img - RED).max(axis=-1) <= 8)
     yellow = _bbox(np.abs(img - YELLOW).max(axis=-1) <= 8)
     iou = _iou(red, yellow) if red is not None and yellow is not None else 0.0
-    if iou >= 0.75:
+    if iou >= 0.9:
         return {"category": 1, "scale": 2, "translation": 2, "shape": 2, "rotation": 2, "tilt": 2}  # 11
-    if iou >= 0.55:
+    if iou >= 0.7:
         return {"category": 1, "scale": 2, "translation": 2, "shape": 2, "rotation": 2, "tilt": 1}  # 10
-    if iou >= 0.3:
+    if iou >= 0.4:
         return {"category": 1, "scale": 1, "translation": 1, "shape": 2, "rotation": 2, "tilt": 1}  # 8
     return {"category": 0, "scale": 0, "translation": 1, "shape": 1, "rotation": 1, "tilt": 1}  # 4
 
@@ -117,9 +117,9 @@ def _paint(path: str, fn) -> None:
 
 
 @pytest.fixture(scope="module")
-def marked(workspaces, tmp_path_factory):
+def marked(vlm_workspace, tmp_path_factory):
     """The copied workspace, its markers, and the ids they mark."""
-    ws = _copy_workspace(workspaces["masks"], tmp_path_factory.mktemp("vlm"))
+    ws = _copy_workspace(vlm_workspace, tmp_path_factory.mktemp("vlm"))
     imgs = ws.query("SELECT i.image_id, i.file_path, count(*) AS n FROM images i JOIN objects o USING (image_id) "
                     "GROUP BY ALL ORDER BY image_id").to_pylist()
     assert len(imgs) >= 4
@@ -141,10 +141,11 @@ def marked(workspaces, tmp_path_factory):
 
     other = np.asarray(Image.open(other_img["file_path"]).convert("RGB"))
 
-    def collage(img):
+    def collage(img):  # two photos side by side with a white gutter, a common collage layout
         h, w = img.shape[:2]
         right = np.asarray(Image.fromarray(other).resize((w - w // 2, h)))
         img[:, w // 2:] = right
+        img[:, w // 2 - 3: w // 2 + 3] = 255
         return img
 
     _paint(poster_img["file_path"], square)
@@ -229,10 +230,15 @@ def test_vlm_stages_write_their_rows_from_the_crops(marked, tmp_path, monkeypatc
     totals = [s["total"] for s in scores.values()]
     assert 11 in totals and min(totals) <= 10  # both outcomes of the threshold occur
 
-    # vlm_select: one row per scored annotation; a candidate when the best total is 11.
+    # vlm_select: one row per annotation with a scored candidate that passed every filter (the
+    # small objects' candidates are scored for small_upgrade); a candidate when the best total is 11.
+    fails: dict[str, set] = {}
+    for r in _rows(ws, "SELECT candidate_id, filter FROM filter_results WHERE candidate_id IS NOT NULL AND NOT passed"):
+        fails.setdefault(r["candidate_id"], set()).add(r["filter"])
     best = {}
     for s in scores.values():
-        best[s["annotation_id"]] = max(best.get(s["annotation_id"], 0), s["total"])
+        if s["candidate_id"] not in fails:
+            best[s["annotation_id"]] = max(best.get(s["annotation_id"], 0), s["total"])
     sel = {r["annotation_id"]: r for r in _rows(ws, "SELECT * FROM selections_vlm")}
     assert set(sel) == set(best)
     for a, r in sel.items():
@@ -241,6 +247,21 @@ def test_vlm_stages_write_their_rows_from_the_crops(marked, tmp_path, monkeypatc
             assert r["candidate_id"] is not None and scores[r["candidate_id"]]["total"] == 11 and r["reasons"] == []
         else:
             assert r["candidate_id"] is None and r["reasons"] == ["vlm_below_threshold"]
+
+    # small_upgrade: the small objects whose best qualifying candidate (only failure small_object;
+    # total >= 10, category 1, generator in the set, IoU >= 0.5 at 10) gets a row.
+    cand = {r["candidate_id"]: r for r in _rows(ws, "SELECT candidate_id, generator, iou2d FROM final_candidates")}
+    gens = {"labelany3d", "sam3d", "ransac_pca"}
+    small = {s["annotation_id"] for s in scores.values() if fails.get(s["candidate_id"]) == {"small_object"}}
+    want_up = {s["annotation_id"] for s in scores.values()
+               if fails.get(s["candidate_id"]) == {"small_object"} and s["category"] == 1 and s["total"] >= 10
+               and cand[s["candidate_id"]]["generator"] in gens
+               and (s["total"] == 11 or (cand[s["candidate_id"]]["iou2d"] or -1) >= 0.5)}
+    up = {r["annotation_id"]: r for r in _rows(ws, "SELECT * FROM selections_small_upgrade")}
+    assert small and want_up and set(up) == want_up  # the workspace has small objects, some upgraded
+    for r in up.values():
+        assert r["method"] == "vlm" and r["reasons"] == ["small_upgrade"] and r["candidate_id"] in scores
+        assert fails[r["candidate_id"]] == {"small_object"} and scores[r["candidate_id"]]["total"] >= 10
 
     # annotation_status reflects them.
     st = {r["annotation_id"]: r for r in _rows(ws, "SELECT * FROM annotation_status")}
@@ -254,6 +275,11 @@ def test_vlm_stages_write_their_rows_from_the_crops(marked, tmp_path, monkeypatc
             assert st[a]["selection_method"] == "vlm"
         else:
             assert st[a]["selected_candidate_id"] == r["candidate_id"] and st[a]["score_total"] == 11
+    for a, r in up.items():  # the upgrade overrides small_object
+        assert st[a]["ignore3D"] == 0 and st[a]["selected_candidate_id"] == r["candidate_id"]
+        assert "small_object" not in st[a]["reasons"] and st[a]["score_total"] >= 10
+    for a in small - set(up) - set(sel):
+        assert st[a]["ignore3D"] == 1 and "small_object" in st[a]["reasons"]
     # Export: the composite images are absent; the poster is ignore3D with its reason.
     export_split(ws, "all", tmp_path / "export", depth=False)
     data = json.loads((tmp_path / "export" / "all.json").read_text())
@@ -289,11 +315,11 @@ def test_vlm_stages_write_their_rows_from_the_crops(marked, tmp_path, monkeypatc
         (ws.root / "llm_cache.saved").rename(ws.root / "llm_cache.duckdb")
 
 
-def test_without_a_vlm_the_stages_are_recorded_as_skipped(workspaces, tmp_path):
+def test_without_a_vlm_the_stages_are_recorded_as_skipped(vlm_workspace, tmp_path):
     from datagen.engine.runner import run_stages
     from datagen.store import Workspace
 
-    shutil.copytree(workspaces["masks"].root, tmp_path / "ws")
+    shutil.copytree(vlm_workspace.root, tmp_path / "ws")
     ws = Workspace.open(tmp_path / "ws")
     rep = run_stages(ws, VLM_STAGES, force=VLM_STAGES)
     assert rep.ok

@@ -30,11 +30,11 @@ def _score(a: str, c: str, total: int, category: int = 1) -> CandidateScoreRow:
 
 
 @pytest.fixture(scope="module")
-def crafted(workspaces, tmp_path_factory):
+def crafted(vlm_workspace, tmp_path_factory):
     from datagen.store import Workspace
 
     root = tmp_path_factory.mktemp("thr")
-    shutil.copytree(workspaces["masks"].root, root / "ws")
+    shutil.copytree(vlm_workspace.root, root / "ws")
     ws = Workspace.open(root / "ws")
     surv = ws.query("""
         WITH f AS (SELECT DISTINCT candidate_id FROM filter_results WHERE candidate_id IS NOT NULL AND NOT passed)

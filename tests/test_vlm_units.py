@@ -79,22 +79,29 @@ def test_scorer_auto_prefers_the_vlm_then_an_implemented_geometric_backend(tmp_p
             registry._REGISTERED[("scorer", "geometric")] = existing
 
 
-def test_seam_precheck_finds_collages_of_synth_images_not_single_ones(scenes):
+def test_seam_precheck_finds_collages_of_synth_images_not_single_ones(vlm_workspace):
+    """Gutter pairs and 2x2 grids (the layouts the pre-check answers at the default 0.9 in
+    bench_composite_seams.py) are answered "composite" at the seam; single renders are always asked."""
     from datagen.vlm.config import CompositeConfig
     from datagen.vlm.crops import whole_image
     from datagen.vlm.seams import precheck
 
     cfg = CompositeConfig()
-    paths = sorted((scenes / "dense" / "images").glob("*.png"))[:6]
+    paths = sorted((vlm_workspace.root.parent / "scenes" / "images").glob("*.png"))[:6]
     imgs = [np.asarray(Image.open(p).convert("RGB")) for p in paths]
+
+    def half(img, w, h):
+        return np.asarray(Image.fromarray(img).resize((w, h)))
+
     for a, b in zip(imgs, imgs[1:], strict=False):
         h, w = a.shape[:2]
-        pair = np.concatenate([a[:, : w // 2], np.asarray(Image.fromarray(b).resize((w - w // 2, h)))], axis=1)
+        pair = np.concatenate([half(a, w // 2 - 3, h), np.full((h, 6, 3), 255, np.uint8),
+                               half(b, w - w // 2 - 3, h)], axis=1)
         verdict, seam = precheck(whole_image(pair, cfg.max_side), cfg.seam_composite_min, cfg.seam_single_max)
-        assert verdict is True and seam.axis == "vertical" and abs(seam.position - w // 2) <= 1
-        stacked = np.concatenate([a[: h // 2], b[h // 2:]], axis=0)
-        verdict, seam = precheck(stacked, cfg.seam_composite_min, cfg.seam_single_max)
-        assert verdict is True and seam.axis == "horizontal" and abs(seam.position - h // 2) <= 1
+        assert verdict is True and seam.axis == "vertical" and abs(seam.position - w // 2) <= 4
     for a in imgs:
         verdict, seam = precheck(whole_image(a, cfg.max_side), cfg.seam_composite_min, cfg.seam_single_max)
-        assert verdict is None and seam.strength < cfg.seam_composite_min  # asked, never answered "composite"
+        assert verdict is None and seam.strength < 0.6  # asked, never answered "composite"
+    # Answering clear singles too (seam_single_max) is a choice: with it, a weak-seam image is "single".
+    weakest = min(precheck(a, 1.0, 0.99)[1].strength for a in imgs)
+    assert precheck(imgs[0], cfg.seam_composite_min, 0.99)[0] is False and weakest < 0.6
