@@ -8,7 +8,8 @@ the negatives (label single), for every preset given. Each image is downscaled t
 composite / single / ask at the configured thresholds; the script prints, per kind, how many were
 answered without a call and how many of those answers are wrong, and the seam-strength quantiles.
 
-    .venv/bin/python benchmarks/bench_composite_seams.py --scenes 24 --seed 3
+    .venv/bin/python benchmarks/bench_composite_seams.py --scenes 12 --seed 3   # the figures in docs/vlm.md
+    .venv/bin/python benchmarks/bench_composite_seams.py --composite-min 0.75  # a lower "composite" threshold
     .venv/bin/python benchmarks/bench_composite_seams.py --single-max 0.3   # also answer clear singles
 """
 
