@@ -18,7 +18,8 @@ from datagen.config import Config, HttpUrlOrEmpty, Section
 from datagen.models.llm_config import LLMEndpointConfig
 from datagen.models.registry import GeneratorNames
 
-NOT_CONFIGURED = "skipped: no VLM configured ([vlm] base_url is empty; set it in datagen.toml or DATAGEN_VLM_BASE_URL)"
+# No square brackets: the message is printed through rich, which would read "[vlm]" as markup.
+NOT_CONFIGURED = "skipped: no VLM configured (vlm.base_url is empty; set it in datagen.toml or DATAGEN_VLM_BASE_URL)"
 
 
 class _EndpointOverride(Section):
