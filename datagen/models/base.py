@@ -274,6 +274,16 @@ class Scorer(Backend):
     kind = "scorer"
     stage = "vlm_score"
 
-    def score(self, batch: list[dict[str, Any]]) -> list[dict[str, float]]:
-        """Per candidate, one score per criterion."""
+    def score(self, batch: list[dict[str, Any]]) -> list[dict[str, Any] | None]:
+        """Per candidate of ``batch``, in order, its six criteria or None (not scored; the stage writes
+        no row for it).
+
+        ``batch``: rows of :func:`datagen.vlm.scoring.scored_candidates_sql`, whole images at a time
+        (candidate_id, annotation_id, image_id, generator, loss, iou2d, center_cam (3) m,
+        dimensions (W, H, L) m, R_cam (3x3), category_id, bbox_xyxy px of the original image,
+        file_path, width, height, K_px and working_width / working_height of the working resolution).
+        Each dict: ``category`` 0|1 and ``scale``, ``translation``, ``shape``, ``rotation``, ``tilt``
+        0-2 (ints; the stage sums the total, 0-11), optionally ``model``, ``prompt_version`` and
+        ``reply`` (stored with the row; model defaults to the scorer's name). ``setup(config)`` runs
+        first; the stage ``vlm_score`` picks the backend by ``[vlm_score] scorer``."""
         raise NotImplementedError
