@@ -287,6 +287,17 @@ def test_vlm_stages_write_their_rows_from_the_crops(marked, tmp_path, monkeypatc
     assert not exported & bad_images and len(exported) == _rows(ws, "SELECT count(*) AS n FROM images")[0]["n"] - 2
     ann = {a["datagen_id"]: a for a in data["annotations"]}
     assert ann[marked["poster"]]["ignore3D"] == 1 and not ann[marked["poster"]]["valid3D"]
+    assert "depicted" in ann[marked["poster"]]["ignore_reasons"]
+    for a, r in sel.items():  # the VLM's choice is exported; below the threshold, ignore3D with its reason
+        if r["candidate_id"] is None:
+            assert ann[a]["ignore3D"] == 1 and "vlm_below_threshold" in ann[a]["ignore_reasons"]
+        else:
+            assert ann[a]["source_model"] == cand[r["candidate_id"]]["generator"]
+    for a, r in up.items():  # an upgraded small object is exported with its box; only Omni3D's own
+        # is_ignore rules (e.g. min_height, for the tiniest) may still drop it
+        assert ann[a]["source_model"] == cand[r["candidate_id"]]["generator"]
+        assert ann[a]["valid3D"] or any(x.startswith("omni3d:") for x in ann[a]["ignore_reasons"])
+    assert any(ann[a]["valid3D"] for a in up)
 
     # A forced rerun sends nothing: every reply comes from the cache.
     before = {t: ws.read(t).sort_by([(c, "ascending") for c in key]) for t, key in
@@ -306,6 +317,19 @@ def test_vlm_stages_write_their_rows_from_the_crops(marked, tmp_path, monkeypatc
         assert not rep.ok
         msgs = " ".join(f for s in rep.stages for f in s.failures)
         assert "offline:" in msgs and "not in the cache" in msgs and marked["poster"] in msgs
+        # The same through the CLI: `datagen run --offline` lists the misses and exits non-zero.
+        from typer.testing import CliRunner
+
+        from datagen.cli import app
+
+        with FakeOpenAIServer(fake_vlm) as srv:
+            args = ["run", "-w", str(ws.root), "--stage", "depicted", "--force", "--offline"]
+            for o in _overrides(srv.base_url):
+                args += ["--set", o]
+            res = CliRunner().invoke(app, args, catch_exceptions=False)
+            assert srv.request_count == 0
+        out = res.stdout + res.stderr
+        assert res.exit_code != 0 and "not in the cache" in out and marked["poster"] in out, out
         for t, key in (("filter_results", ("annotation_id", "filter")), ("candidate_scores", ("candidate_id",)),
                        ("selections_vlm", ("annotation_id",))):
             assert ws.read(t).sort_by([(c, "ascending") for c in key]).equals(before[t]), t
@@ -313,6 +337,15 @@ def test_vlm_stages_write_their_rows_from_the_crops(marked, tmp_path, monkeypatc
         monkeypatch.delenv("DATAGEN_OFFLINE")
         (ws.root / "llm_cache.duckdb").unlink(missing_ok=True)
         (ws.root / "llm_cache.saved").rename(ws.root / "llm_cache.duckdb")
+
+
+    # sample: with a budget above the pool, every file is taken but the composite ones (no export holds them).
+    monkeypatch.setenv("DATAGEN_OFFLINE", "1")  # nothing to send: sample reads the tables the VLM stages wrote
+    rep = run_stages(ws, ["sample"], _overrides("http://127.0.0.1:9/v1") + ["sample.val_images=100",
+                                                                             "sample.test_images=0"], force=["sample"])
+    assert rep.ok, [f for s in rep.stages for f in s.failures]
+    split = {r["image_id"] for r in _rows(ws, "SELECT image_id FROM splits")}
+    assert split and not split & bad_images
 
 
 def test_without_a_vlm_the_stages_are_recorded_as_skipped(vlm_workspace, tmp_path):
