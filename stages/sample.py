@@ -16,8 +16,8 @@ register_section("sample", SampleConfig)
 @register_stage
 class SampleStage(TableStage):
     name = "sample"
-    version = 1
-    inputs = ("selected", "objects", "final_candidates", "images", "annotations")
+    version = 2  # 2: annotations an annotation-level filter (depicted, composite) failed leave the pool
+    inputs = ("selected", "objects", "final_candidates", "images", "annotations", "filter_results")
     outputs = (SplitRow, SplitCategoryRow)
     config_section = "sample"
 

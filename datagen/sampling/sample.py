@@ -1,8 +1,10 @@
 """The paper's three-phase balanced sampling of the val and test splits (stage `sample`, `datagen sample`).
 
 The pool is every annotation with a selected box (view ``selected``: human > vlm > policy; a
-candidate and a quality that is not ``unacceptable_*``) whose source is listed in
-``sample.source_shares`` (default COCO, LVIS, Objects365: V3Det is training-only). Whole *files*
+candidate and a quality that is not ``unacceptable_*``) that no annotation-level filter failed
+(``depicted``, ``composite``: a composite image, which no export holds, never takes a val/test
+slot) and whose source is listed in ``sample.source_shares`` (default COCO, LVIS, Objects365:
+V3Det is training-only). Whole *files*
 are sampled: images sharing a ``file_key`` (COCO and LVIS rows of one file) form one unit and all
 their rows go to the same split, so no file is in two splits or in a split and train. A file that
 carries any annotation of an unlisted source (e.g. V3Det) is left out of the pool altogether, so
@@ -232,6 +234,7 @@ JOIN final_candidates c ON c.candidate_id = s.candidate_id
 JOIN images i ON i.image_id = o.image_id
 WHERE s.candidate_id IS NOT NULL AND coalesce(s.quality NOT LIKE 'unacceptable%', true)
   AND list_contains($1, o.source) AND isfinite(c.center_cam[3]) AND c.center_cam[3] > 0
+  AND o.annotation_id NOT IN (SELECT annotation_id FROM filter_results WHERE candidate_id IS NULL AND NOT passed)
   AND i.file_key NOT IN (SELECT file_key FROM excluded)
   AND i.file_key NOT IN (SELECT i2.file_key FROM fixed_splits f JOIN images i2 USING (image_id))
 """, [sources])
