@@ -79,7 +79,9 @@ def coco_only(tiny: Path, root: Path, source: str = "coco") -> Workspace:
 # -- 6. export runs the stages it reads -----------------------------------------------------------
 def test_export_after_run_until_rules_runs_select_first_and_reruns_it_when_stale(ruled, tmp_path):
     ws = copy_ws(ruled, tmp_path / "ws")
-    assert [p.stage for p in pending_stages(ws, ["select"])] == ["priors", "sizes", "cap", "select"]
+    # depicted and composite write filter_results too (annotation-level rows), which select reads.
+    assert [p.stage for p in pending_stages(ws, ["select"])] == ["composite", "depicted", "priors", "sizes", "cap",
+                                                                  "select"]
     code, out, err = cli("export", "-w", ws.root, "--split", "all", "--out", tmp_path / "e1", "--json",
                          "--workers", "1")
     assert code == EXIT_OK, err
