@@ -247,31 +247,41 @@ def omni3d_ignore_reasons_many(anns: list[dict[str, Any]], image_heights,
 def omni3d_ignore_reasons_arrays(behind_camera, valid3d, dims, lidar_pts, segmentation_pts, depth_error,
                                  tight, proj, trunc, center_z, image_heights, truncation, visibility,
                                  category_name, settings: dict[str, Any] | None = None) -> list[list[str]]:
-    """:func:`omni3d_ignore_reasons_many` over columns of N annotations (the exporter's form).
+    """:func:`omni3d_ignore_reasons_many` over columns of N annotations (arguments as
+    :func:`omni3d_ignore_rule_hits`)."""
+    names, hits = omni3d_ignore_rule_hits(behind_camera, valid3d, dims, lidar_pts, segmentation_pts, depth_error,
+                                          tight, proj, trunc, center_z, image_heights, truncation, visibility,
+                                          category_name, settings)
+    out: list[list[str]] = [[] for _ in range(len(hits))]
+    rows = np.flatnonzero(hits.any(axis=1))
+    if len(rows):  # name each distinct combination of rules once
+        codes = hits[rows].astype(np.int64) @ (np.int64(1) << np.arange(len(names), dtype=np.int64))
+        patterns, which = np.unique(codes, return_inverse=True)
+        named = [[names[j] for j in range(len(names)) if code >> j & 1] for code in patterns.tolist()]
+        for i, k in zip(rows.tolist(), which.reshape(-1).tolist(), strict=True):
+            out[i] = list(named[k])
+    return out
+
+
+def omni3d_ignore_rule_hits(behind_camera, valid3d, dims, lidar_pts, segmentation_pts, depth_error,
+                            tight, proj, trunc, center_z, image_heights, truncation, visibility,
+                            category_name, settings: dict[str, Any] | None = None) -> tuple[list[str], np.ndarray]:
+    """The rules of Omni3D's / WildDet3D's ``is_ignore`` over columns of N annotations: (rule names (R,),
+    hits (N, R) bool, True = the rule ignores the annotation), after the loaders' early stop.
 
     behind_camera, valid3d (N,) bool; dims (N, 3) m; lidar_pts, segmentation_pts, depth_error,
     truncation, visibility (N,), -1 = unknown; tight, proj, trunc (N, 4) XYXY px (NaN / None rows
     where missing); center_z (N,) m; image_heights (N,) px; category_name (N,) str or None."""
-    n = len(center_z)
-    if n == 0:
-        return []
     valid = validity_rules(behind_camera, valid3d, dims, lidar_pts, segmentation_pts, depth_error)
-    box = loader_boxes_xyxy(tight, proj, trunc, settings)
+    box = loader_boxes_xyxy(tight, proj, trunc, settings) if len(center_z) else np.zeros((0, 4))
     train = training_filter_rules(center_z, box[:, 3] - box[:, 1], image_heights, truncation, visibility,
                                   settings, category_name)
     names = [*valid, *train]
-    hits = np.stack([*valid.values(), *train.values()], axis=1)  # (N, rules)
+    hits = np.stack([np.asarray(v, dtype=bool).reshape(-1) for v in (*valid.values(), *train.values())], axis=1)
     first = ("behind_camera", "not_valid3D")
     rest = [j for j, k in enumerate(names) if k not in first]
     hits[np.ix_(valid[first[0]] | valid[first[1]], rest)] = False  # the loaders stop at these two
-    out: list[list[str]] = [[] for _ in range(n)]
-    rows = np.flatnonzero(hits.any(axis=1))
-    if len(rows):  # name each distinct combination of rules once
-        patterns, which = np.unique(hits[rows], axis=0, return_inverse=True)
-        named = [[names[j] for j in np.flatnonzero(pat).tolist()] for pat in patterns]
-        for i, k in zip(rows.tolist(), which.reshape(-1).tolist(), strict=True):
-            out[i] = list(named[k])
-    return out
+    return names, hits
 
 
 def omni3d_ignore_reasons(ann: dict[str, Any], image_height: float,

@@ -41,7 +41,6 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from datagen.console import count_progress
-from datagen.geometry.boxes import box_corners
 from datagen.geometry.camera import default_intrinsics, project_boxes, resize_nearest, scale_intrinsics
 from datagen.ingest.sources import dataset_ids
 from datagen.store import Workspace
@@ -51,7 +50,7 @@ from schemas.omni3d import (
     Omni3DCategory,
     Omni3DImage,
     loader_boxes_xyxy,
-    omni3d_ignore_reasons_arrays,
+    omni3d_ignore_rule_hits,
 )
 
 SPLITS = ("train_human", "train_synthetic", "val", "test", "all")
@@ -270,10 +269,10 @@ class _ImageColumns:
     """One batch of exported images: (B,) arrays / lists; K (B, 3, 3) px of the original image."""
 
     int_id: np.ndarray
-    datagen_id: list
-    source: list
+    datagen_id: pa.Array
+    source: pa.Array
     dataset_id: np.ndarray
-    file_path: list
+    file_path: pa.Array
     width: np.ndarray
     height: np.ndarray
     K: np.ndarray
@@ -284,14 +283,15 @@ class _ImageColumns:
 
 def _image_columns(batch: pa.RecordBatch, ids: dict[str, int]) -> _ImageColumns:
     c = batch.column
-    source = c("source").to_pylist()
+    enc = c("source").dictionary_encode()
+    dataset_id = np.array([ids.get(v, -1) for v in enc.dictionary.to_pylist()] + [ids.get(None, -1)], dtype=np.int64)
     K = _original_Ks(_array(c("K_work"), (3, 3)), c("K_work").is_valid().to_numpy(zero_copy_only=False),
                      _floats(c("working_width")), _floats(c("width")), _floats(c("height")),
                      _floats(c("working_height")))
     return _ImageColumns(
-        int_id=_ints(c("int_id"), -1), datagen_id=c("image_id").to_pylist(), source=source,
-        dataset_id=np.array([ids.get(s, -1) for s in source], dtype=np.int64).reshape(-1),
-        file_path=c("file_path").to_pylist(), width=_ints(c("width"), -1), height=_ints(c("height"), -1), K=K,
+        int_id=_ints(c("int_id"), -1), datagen_id=c("image_id"), source=c("source"),
+        dataset_id=dataset_id[_ints(enc.indices, len(enc.dictionary))],
+        file_path=c("file_path"), width=_ints(c("width"), -1), height=_ints(c("height"), -1), K=K,
         gravity=_array(c("gravity_cam"), (3,)), has_gravity=c("gravity_cam").is_valid().to_numpy(zero_copy_only=False),
         depth_artifact=c("depth_artifact").to_pylist())
 
@@ -329,15 +329,15 @@ class _AnnotationColumns:
     id: np.ndarray
     image_id: np.ndarray
     category_id: np.ndarray
-    category_name: list
+    category_name: pa.Array
     bbox2D_tight: np.ndarray
     tight_missing: np.ndarray
     segmentation_pts: np.ndarray
     lidar_pts: np.ndarray
-    human_quality: list
-    source_model: list
-    datagen_id: list
-    source: list
+    human_quality: pa.Array
+    source_model: pa.Array
+    datagen_id: pa.Array
+    source: pa.Array
     center_cam: np.ndarray
     dimensions: np.ndarray
     R_cam: np.ndarray
@@ -348,7 +348,8 @@ class _AnnotationColumns:
     truncation: np.ndarray
     visibility: np.ndarray
     valid3D: np.ndarray
-    ignore_reasons: list
+    reason_lists: list  # the distinct ignore_reasons lists; [0] is []
+    reason_index: np.ndarray  # (N,) row -> its list in reason_lists
     bbox: np.ndarray
     area: np.ndarray
     iscrowd: np.ndarray
@@ -357,6 +358,10 @@ class _AnnotationColumns:
     @property
     def n(self) -> int:
         return len(self.id)
+
+    @property
+    def ignore_reasons(self) -> list[list[str]]:
+        return [self.reason_lists[k] for k in self.reason_index.tolist()]
 
 
 def _rle_areas(rles: list, heights: np.ndarray, widths: np.ndarray) -> np.ndarray:
@@ -403,7 +408,7 @@ def annotation_columns(batch: pa.RecordBatch, images: _ImageGeometry) -> _Annota
         p = project_boxes(center[idx], dims[idx], R[idx], K, np.stack([width[idx], height[idx]], axis=1))
         proj[idx] = np.nan_to_num(p.unclipped_xyxy, nan=-1.0)
         trunc[idx] = np.nan_to_num(p.clipped_xyxy, nan=-1.0)
-        corners[idx] = np.round(box_corners(center[idx], dims[idx], R[idx]), 6)
+        corners[idx] = np.round(p.corners, 6)  # box_corners(center, dims, R), computed by the projection
         behind[idx], outside[idx] = p.behind_camera, p.outside_fraction
         occ_col = c("occlusion_ratio").filter(sel)
         visibility[idx] = np.where(occ_col.is_valid().to_numpy(zero_copy_only=False), 1.0 - _floats(occ_col), -1.0)
@@ -420,123 +425,141 @@ def annotation_columns(batch: pa.RecordBatch, images: _ImageGeometry) -> _Annota
     ignore = np.where(status_missing, True, _ints(status, 1) != 0) | iscrowd | ~has_box
     seg = _rle_areas(c("mask_rle").to_pylist(), height, width)
     lidar = _ints(c("n_points"), -1)
-    category_name = c("category_id").to_pylist()
     check = np.flatnonzero(~ignore)
-    omni = omni3d_ignore_reasons_arrays(
+    rules, hits = omni3d_ignore_rule_hits(
         behind[check], np.ones(len(check), dtype=bool), dims[check], lidar[check], seg[check],
         np.full(len(check), -1.0), tight[check], proj[check], trunc[check], center[check, 2], height[check],
-        outside[check], visibility[check], [category_name[i] for i in check])
-    reasons: list[list[str]] = [[] for _ in range(n)]
-    for i, why in zip(check.tolist(), omni, strict=True):
-        if why:
-            ignore[i] = True
-            reasons[i] = [f"omni3d:{w}" for w in why]
+        outside[check], visibility[check], c("category_id").take(pa.array(check)).to_pylist())
+    # Reasons by combination, not by row: (stated reasons, crowd / not lifted, Omni3D rules hit) -> one
+    # sorted list each; rows keep the index of theirs (0: the valid rows' []).
+    omni = np.zeros(n, dtype=np.int64)
+    omni[check] = hits.astype(np.int64) @ (np.int64(1) << np.arange(len(rules), dtype=np.int64))
+    ignore |= omni != 0
     ignored = np.flatnonzero(ignore)
-    stated = c("reasons").take(pa.array(ignored)).to_pylist()
-    merged: dict[tuple, list[str]] = {}  # few distinct combinations: sort each once
-    for i, given in zip(ignored.tolist(), stated, strict=True):
-        if iscrowd[i]:
+    stated = pc.fill_null(pc.binary_join(c("reasons").take(pa.array(ignored)), "\x1f"), "").dictionary_encode()
+    kind = np.where(iscrowd[ignored], 1, np.where(status_missing[ignored], 2, 0))
+    key = (stated.indices.to_numpy(zero_copy_only=False).astype(np.int64) * 3 + kind) << len(rules) | omni[ignored]
+    combos, which = np.unique(key, return_inverse=True)
+    texts = stated.dictionary.to_pylist()
+    reason_lists: list[list[str]] = [[]]
+    for k in combos.tolist():
+        stated_k, kd = divmod(k >> len(rules), 3)
+        text, code = texts[stated_k], k & ((1 << len(rules)) - 1)
+        given = text.split("\x1f") if text else []
+        if kd == 1:
             given = ["iscrowd"]
-        elif status_missing[i]:
+        elif kd == 2:
             given = given or ["not_lifted"]
-        key = (*(given or ()), *reasons[i])
-        if key not in merged:
-            merged[key] = sorted(set(key))
-        reasons[i] = merged[key]
-    method = c("method").to_pylist()
+        hit = [f"omni3d:{rules[j]}" for j in range(len(rules)) if code >> j & 1]
+        reason_lists.append(sorted(set(given + hit)))
+    reason_index = np.zeros(n, dtype=np.int64)
+    reason_index[ignored] = which.reshape(-1) + 1
+    quality = pc.if_else(pc.equal(pc.fill_null(c("method"), ""), "human"), c("quality"),
+                         pa.nulls(n, c("quality").type))
     return _AnnotationColumns(
         id=_ints(c("ann_int_id"), -1), image_id=_ints(c("image_int_id"), -1),
-        category_id=_ints(c("category_int_id"), -1), category_name=category_name, bbox2D_tight=tight,
-        tight_missing=tight_missing, segmentation_pts=seg, lidar_pts=lidar,
-        human_quality=[q if m == "human" else None for q, m in zip(c("quality").to_pylist(), method, strict=True)],
-        source_model=c("generator").to_pylist(), datagen_id=c("annotation_id").to_pylist(),
-        source=c("source").to_pylist(), center_cam=center, dimensions=dims, R_cam=R, bbox3D_cam=corners,
-        bbox2D_proj=proj, bbox2D_trunc=trunc, behind_camera=behind, truncation=outside, visibility=visibility,
-        valid3D=~ignore, ignore_reasons=reasons, bbox=coco_bbox, area=coco_area, iscrowd=iscrowd.astype(np.int64),
+        category_id=_ints(c("category_int_id"), -1), category_name=c("category_id"), bbox2D_tight=tight,
+        tight_missing=tight_missing, segmentation_pts=seg, lidar_pts=lidar, human_quality=quality,
+        source_model=c("generator"), datagen_id=c("annotation_id"), source=c("source"), center_cam=center,
+        dimensions=dims, R_cam=R, bbox3D_cam=corners, bbox2D_proj=proj, bbox2D_trunc=trunc, behind_camera=behind,
+        truncation=outside, visibility=visibility, valid3D=~ignore, reason_lists=reason_lists,
+        reason_index=reason_index, bbox=coco_bbox, area=coco_area, iscrowd=iscrowd.astype(np.int64),
         has_box=has_box)
 
 
 # ------------------------------------------------------------------------------------------- JSON text
 
 
-# A column's JSON texts: (opening, N bodies, closing) - the pieces every row shares stay out of the
-# per-row strings (Arrow joins them); or one bytes value for every row; or a list of N texts, None
-# where the row leaves the key out.
-Texts = tuple[bytes, list[bytes], bytes]
+# A column's JSON texts are an Arrow binary array (N,): one orjson call encodes a whole column and the
+# text is cut per row where the rows' separators are (found with numpy), without a Python object per
+# row; Arrow then joins each row's pieces. The bytes are orjson's, as when it encoded one dict per record.
+_BIN = pa.binary()
 
 
-def _json_numbers(a: np.ndarray) -> Texts:
+def _cut(text: bytes, ends: np.ndarray) -> pa.Array:
+    """``text`` cut into pieces at ``ends`` (each the index one past a piece's last byte, which is a
+    separator dropped from the piece), as a binary array."""
+    offsets = np.concatenate([[0], ends]).astype(np.int64)
+    arr = pa.Array.from_buffers(pa.large_binary(), len(ends), [None, pa.py_buffer(offsets), pa.py_buffer(text)])
+    return pc.binary_slice(arr, 0, -1).cast(_BIN)
+
+
+def _json_numbers(a: np.ndarray) -> pa.Array:
     """orjson's text of each row of a numeric or bool (N,), (N, k) or (N, k, m) array (NaN -> null)."""
-    depth = a.ndim - 1
-    open_, close = b"[" * depth, b"]" * depth
-    if len(a) == 0:
-        return open_, [], close
-    # One orjson call over the array (its float text is the same as for Python floats), split per row:
-    # numbers hold no brackets or commas.
-    text = orjson.dumps(np.ascontiguousarray(a), option=orjson.OPT_SERIALIZE_NUMPY)
-    if depth == 0:
-        return b"", text[1:-1].split(b","), b""
-    return open_, text[1 + depth:-1 - depth].split(close + b"," + open_), close
+    n, depth = len(a), a.ndim - 1
+    if n == 0:
+        return pa.array([], _BIN)
+    # orjson's float text for numpy values is the one for Python floats. Rows are separated by a comma
+    # after `depth` closing brackets (numbers hold neither); one more comma closes the last row.
+    text = orjson.dumps(np.ascontiguousarray(a), option=orjson.OPT_SERIALIZE_NUMPY)[1:-1] + b","
+    buf = np.frombuffer(text, dtype=np.uint8)
+    at = buf[depth:] == ord(",")
+    for k in range(1, depth + 1):
+        at &= buf[depth - k:len(buf) - k] == ord("]")
+    ends = np.flatnonzero(at) + depth + 1
+    if len(ends) != n:  # cannot happen for numbers; keep the slow, obviously right way
+        return pa.array([orjson.dumps(v) for v in a.tolist()], _BIN)
+    return _cut(text, ends)
 
 
-def _json_strings(values: list) -> Texts | bytes:
-    """orjson's text of each value of a list of str (None -> null)."""
-    present = [v for v in values if v is not None]
-    if not present:
-        return b"null"
-    # Inside an encoded string every quote is escaped, so '","' only ever separates two elements.
-    bodies = orjson.dumps(present)[2:-2].split(b'","')
-    if len(present) == len(values):
-        return b'"', bodies, b'"'
-    it = iter(bodies)
-    return b"", [b"null" if v is None else b'"' + next(it) + b'"' for v in values], b""
+def _json_strings(col: pa.Array) -> pa.Array:
+    """orjson's text of each value of a string column (null -> null).
+
+    Few distinct values (names, sources): each distinct one is encoded once and taken per row. Many (ids,
+    paths): one orjson call over the column, cut where '",' is followed by '"' (inside an encoded string
+    every quote is escaped, so that only happens between two strings)."""
+    n = len(col)
+    if n == 0:
+        return pa.array([], _BIN)
+    if col.null_count == 0 and (pa.types.is_string(col.type) or pa.types.is_large_string(col.type)):
+        enc = col.dictionary_encode()
+        if len(enc.dictionary) * 4 > n:
+            text = orjson.dumps(col.to_pylist())[1:-1] + b","
+            buf = np.frombuffer(text, dtype=np.uint8)
+            nxt = np.concatenate([buf[2:], [ord('"')]])
+            ends = np.flatnonzero((buf[1:] == ord(",")) & (buf[:-1] == ord('"')) & (nxt == ord('"'))) + 2
+            if len(ends) == n:
+                return _cut(text, ends)
+    enc = col.dictionary_encode()
+    values = pa.array([orjson.dumps(v) for v in enc.dictionary.to_pylist()] + [b"null"], _BIN)
+    return values.take(pc.fill_null(enc.indices, len(enc.dictionary)))
 
 
-def _json_reasons(cols: _AnnotationColumns) -> Texts:
-    """``ignore_reasons``: [] for the valid rows, one orjson call per ignored row."""
-    texts = [b"[]"] * cols.n
-    done: dict[int, bytes] = {}  # rows share their reason lists (annotation_columns)
-    for i in np.flatnonzero(~cols.valid3D).tolist():
-        r = cols.ignore_reasons[i]
-        t = done.get(id(r))
-        if t is None:
-            t = done[id(r)] = orjson.dumps(r)
-        texts[i] = t
-    return b"", texts, b""
+def _json_reasons(cols: _AnnotationColumns) -> pa.Array:
+    """``ignore_reasons``: each distinct list encoded once ([] for the valid rows)."""
+    return pa.array([orjson.dumps(r) for r in cols.reason_lists], _BIN).take(pa.array(cols.reason_index))
 
 
 def _json_rows(fields: list[tuple[str, Any]], n: int) -> pa.Array:
-    """One JSON object per row (N,), keys in the given order: (key, texts) pairs (``Texts``, one bytes
-    value for every row, or a list of N bytes with None where the row leaves the key out)."""
+    """One JSON object per row (N,), keys in the given order: (key, texts) pairs, texts a binary array
+    (N,), one bytes value for every row, or (binary array, present (N,) bool): the key is left out of the
+    rows where present is False."""
     parts: list[Any] = []
     literal = b"{"
     for i, (key, texts) in enumerate(fields):
         sep = (b"" if i == 0 else b",") + orjson.dumps(key) + b":"
         if isinstance(texts, bytes):
             literal += sep + texts
-        elif isinstance(texts, list):  # an optional key: its separator travels with its value
-            parts += [pa.scalar(literal, pa.binary()),
-                      pa.array([b"" if t is None else sep + t for t in texts], pa.binary())]
+        elif isinstance(texts, tuple):  # an optional key: its separator travels with its value
+            values, present = texts
+            with_key = pc.binary_join_element_wise(pa.scalar(sep, _BIN), values, pa.scalar(b"", _BIN))
+            parts += [pa.scalar(literal, _BIN), pc.if_else(pa.array(present), with_key, pa.scalar(b"", _BIN))]
             literal = b""
         else:
-            open_, bodies, close = texts
-            parts += [pa.scalar(literal + sep + open_, pa.binary()), pa.array(bodies, pa.binary())]
-            literal = close
-    parts.append(pa.scalar(literal + b"}", pa.binary()))
+            parts += [pa.scalar(literal + sep, _BIN), texts]
+            literal = b""
+    parts.append(pa.scalar(literal + b"}", _BIN))
     if not any(isinstance(p, pa.Array) for p in parts):
-        parts.insert(0, pa.array([b""] * n, pa.binary()))
-    return pc.binary_join_element_wise(*parts, pa.scalar(b"", pa.binary()))
+        parts.insert(0, pa.array([b""] * n, _BIN))
+    return pc.binary_join_element_wise(*parts, pa.scalar(b"", _BIN))
 
 
-def _tight_texts(cols: _AnnotationColumns) -> Texts:
+def _tight_texts(cols: _AnnotationColumns) -> pa.Array:
     """``bbox2D_tight``: null where the annotation has no box."""
-    open_, bodies, close = _json_numbers(np.where(cols.tight_missing[:, None], 0.0, cols.bbox2D_tight))
+    texts = _json_numbers(np.where(cols.tight_missing[:, None], 0.0, cols.bbox2D_tight))
     if not cols.tight_missing.any():
-        return open_, bodies, close
-    texts = [open_ + b + close for b in bodies]
-    for i in np.flatnonzero(cols.tight_missing).tolist():
-        texts[i] = b"null"
-    return b"", texts, b""
+        return texts
+    return pc.if_else(pa.array(cols.tight_missing), pa.scalar(b"null", _BIN), texts)
 
 
 def annotation_json(cols: _AnnotationColumns) -> pa.Array:
@@ -554,8 +577,7 @@ def annotation_json(cols: _AnnotationColumns) -> pa.Array:
         ("bbox2D_proj", _json_numbers(cols.bbox2D_proj)), ("bbox2D_trunc", _json_numbers(cols.bbox2D_trunc)),
         ("behind_camera", _json_numbers(cols.behind_camera)), ("truncation", _json_numbers(cols.truncation)),
         ("visibility", _json_numbers(cols.visibility)), ("valid3D", _json_numbers(cols.valid3D)),
-        ("ignore3D", _json_numbers(ignored.astype(np.int64))),
-        ("ignore_reasons", _json_reasons(cols)),
+        ("ignore3D", _json_numbers(ignored.astype(np.int64))), ("ignore_reasons", _json_reasons(cols)),
         # Last, so the Omni3D fields keep their bytes; COCO tools (COCOeval "bbox") read these.
         ("bbox", _json_numbers(cols.bbox)), ("area", _json_numbers(cols.area)),
         ("iscrowd", _json_numbers(cols.iscrowd)),
@@ -564,30 +586,25 @@ def annotation_json(cols: _AnnotationColumns) -> pa.Array:
 
 def _prediction_json(cols: _AnnotationColumns) -> pa.Array:
     """The rows with a 3D box as `datagen eval predictions` records (score 1), JSON text."""
-    keep = cols.has_box & ~np.all(cols.center_cam == -1.0, axis=1)
-    idx = np.flatnonzero(keep)
-    sub = {k: [getattr(cols, k)[i] for i in idx] if isinstance(getattr(cols, k), list) else getattr(cols, k)[idx]
-           for k in ("image_id", "category_id", "category_name", "center_cam", "dimensions", "R_cam")}
-    open_, tight, close = _tight_texts(cols)
+    idx = np.flatnonzero(cols.has_box & ~np.all(cols.center_cam == -1.0, axis=1))
+    take = pa.array(idx)
     return _json_rows([
-        ("image_id", _json_numbers(sub["image_id"])), ("category_id", _json_numbers(sub["category_id"])),
-        ("category_name", _json_strings(sub["category_name"])), ("score", b"1.0"), ("score_2d", b"1.0"),
-        ("bbox2D_xyxy", (open_, [tight[i] for i in idx], close)), ("center_cam", _json_numbers(sub["center_cam"])),
-        ("dimensions", _json_numbers(sub["dimensions"])), ("R_cam", _json_numbers(sub["R_cam"])),
+        ("image_id", _json_numbers(cols.image_id[idx])), ("category_id", _json_numbers(cols.category_id[idx])),
+        ("category_name", _json_strings(cols.category_name.take(take))), ("score", b"1.0"), ("score_2d", b"1.0"),
+        ("bbox2D_xyxy", _tight_texts(cols).take(take)), ("center_cam", _json_numbers(cols.center_cam[idx])),
+        ("dimensions", _json_numbers(cols.dimensions[idx])), ("R_cam", _json_numbers(cols.R_cam[idx])),
     ], len(idx))
 
 
-def image_json(cols: _ImageColumns, file_paths: list[str]) -> pa.Array:
+def image_json(cols: _ImageColumns, file_paths: pa.Array) -> pa.Array:
     """The Omni3D image objects of one batch as JSON text (keys in Omni3DImage's order; ``gravity_cam``
     only where the image has one)."""
-    open_, gravity, close = _json_numbers(cols.gravity)
     return _json_rows([
         ("id", _json_numbers(cols.int_id)), ("dataset_id", _json_numbers(cols.dataset_id)),
         ("dataset_name", _json_strings(cols.source)), ("file_path", _json_strings(file_paths)),
         ("width", _json_numbers(cols.width)), ("height", _json_numbers(cols.height)), ("K", _json_numbers(cols.K)),
         ("src_90_rotate", b"0"), ("src_flagged", b"false"), ("datagen_id", _json_strings(cols.datagen_id)),
-        ("gravity_cam", [open_ + g + close if has else None
-                         for g, has in zip(gravity, cols.has_gravity.tolist(), strict=True)]),
+        ("gravity_cam", (_json_numbers(cols.gravity), cols.has_gravity)),
     ], len(cols.int_id))
 
 
@@ -700,12 +717,21 @@ def export_split(ws: Workspace, split: str, out_dir: Path, fmt: str = "omni3d", 
 _NOT_NORMAL = re.compile(r"//|(?:^|/)\.(?:/|$)|./$")
 
 
-def _image_paths(cols: _ImageColumns, out_dir: Path, copy: bool) -> list[str]:
+def _image_paths(cols: _ImageColumns, out_dir: Path, copy: bool) -> pa.Array:
     """``file_path`` of each image as written: the source path as pathlib spells it, or (``copy``) the
     copied file's path relative to the export folder."""
     if copy:
-        return [_copy_image(src, int(i), out_dir) for src, i in zip(cols.file_path, cols.int_id.tolist(), strict=True)]
-    return [str(Path(p)) if not p or _NOT_NORMAL.search(p) else p for p in cols.file_path]
+        return pa.array([_copy_image(src, int(i), out_dir)
+                         for src, i in zip(cols.file_path.to_pylist(), cols.int_id.tolist(), strict=True)], pa.string())
+    paths = cols.file_path
+    odd = pc.or_(pc.match_substring_regex(paths, _NOT_NORMAL.pattern), pc.equal(paths, ""))
+    idx = np.flatnonzero(pc.fill_null(odd, False).to_numpy(zero_copy_only=False))
+    if not len(idx):
+        return paths
+    fixed = paths.to_pylist()
+    for i in idx.tolist():
+        fixed[i] = str(Path(fixed[i]))
+    return pa.array(fixed, pa.string())
 
 
 def _copy_image(file_path: str, int_id: int, out_dir: Path) -> str:
@@ -774,7 +800,10 @@ def _checked_table(columns: dict[str, Any], model) -> pa.Table:
     arrays = []
     for f in schema:
         v = columns[f.name]
-        arrays.append(pa.array(v.tolist() if isinstance(v, np.ndarray) else v, type=f.type))
+        if isinstance(v, pa.Array):
+            arrays.append(v.cast(f.type))
+        else:
+            arrays.append(pa.array(v.tolist() if isinstance(v, np.ndarray) else v, type=f.type))
     t = pa.Table.from_arrays(arrays, schema=schema)
     bad = [f.name for f, col in zip(schema, t.columns, strict=True) if not f.nullable and col.null_count]
     if bad:

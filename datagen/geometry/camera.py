@@ -157,12 +157,15 @@ class ProjectedBoxes:
     outside_fraction (N,) in [0, 1]: share of unclipped_xyxy's area outside the image rectangle
         (1 where there is no projection; 0/1 for a zero-area box inside/outside). NaN when no
         image size was given.
+    corners (N, 8, 3) m: the boxes' corners in the camera frame (:func:`box_corners`), which the
+        projection computed anyway.
     """
 
     unclipped_xyxy: np.ndarray
     clipped_xyxy: np.ndarray
     behind_camera: np.ndarray
     outside_fraction: np.ndarray
+    corners: np.ndarray | None = None
 
     @property
     def visible(self) -> np.ndarray:
@@ -210,7 +213,7 @@ def project_boxes(
     behind = (centre_z <= 0) | ~any_kept
 
     if image_size is None:
-        return ProjectedBoxes(unclipped, unclipped.copy(), behind, np.full(n, np.nan))
+        return ProjectedBoxes(unclipped, unclipped.copy(), behind, np.full(n, np.nan), corners)
 
     clipped = clip_boxes_xyxy(unclipped, image_size)
     area = (unclipped[:, 2] - unclipped[:, 0]) * (unclipped[:, 3] - unclipped[:, 1])
@@ -220,7 +223,7 @@ def project_boxes(
     hits = np.all(np.isfinite(clipped), axis=-1)
     frac = np.where(area > 0, frac, np.where(hits, 0.0, 1.0))
     frac = np.where(any_kept, np.clip(frac, 0.0, 1.0), 1.0)
-    return ProjectedBoxes(unclipped, clipped, behind, frac)
+    return ProjectedBoxes(unclipped, clipped, behind, frac, corners)
 
 
 def scale_intrinsics(K: np.ndarray, sx: float | np.ndarray, sy: float | np.ndarray) -> np.ndarray:
