@@ -4,7 +4,8 @@
 
 Builds a workspace of generated rows (images, annotations, geometry, rotated candidates, policy
 selections; written with pyarrow, not timed), then runs `export_split(..., depth=False)` in a child
-process and prints seconds, annotations/s, peak RSS and the output size. Checks free disk first
+process and prints seconds, annotations/s, its CPU seconds (on a shared host the wall time measures
+the neighbours too), peak RSS and the output size. Checks free disk first
 (the JSON of 4M annotations is ~6 GB). ``--reference`` also runs the per-row exporter this one
 replaced (tests/export_reference.py, main af69c18) on the same workspace, checks that both files
 are byte-identical and prints the speed ratio (the figure that holds across hosts; the reference
@@ -137,10 +138,11 @@ def _export(root: str, out: str, split: str, q, which: str = "columnar") -> None
     else:
         from datagen.export.omni3d import export_split
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), resource.getrusage(resource.RUSAGE_SELF)
     rep = export_split(Workspace.open(root), split, Path(out), depth=False)
-    q.put((time.perf_counter() - t0, rep.images, rep.annotations,
-           resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024))
+    c1 = resource.getrusage(resource.RUSAGE_SELF)
+    cpu = (c1.ru_utime - c0.ru_utime) + (c1.ru_stime - c0.ru_stime)  # this process's CPU s: what a shared host leaves
+    q.put((time.perf_counter() - t0, rep.images, rep.annotations, c1.ru_maxrss / 1024, cpu))
 
 
 def _same_bytes(a: Path, b: Path, block: int = 1 << 24) -> bool:
@@ -181,12 +183,13 @@ def main() -> None:
             out = base / f"out-{which}"
             p = mp.get_context("spawn").Process(target=_export, args=(str(ws.root), str(out), args.split, q, which))
             p.start()
-            secs, n_img, n_ann, rss = q.get()
+            secs, n_img, n_ann, rss, cpu = q.get()
             p.join()
             size = sum(f.stat().st_size for f in out.glob("*.json")) / 1e9
             results[which] = secs
             print(f"{which}: export --split {args.split} --no-depth: {n_img} images, {n_ann} annotations in "
-                  f"{secs:.1f} s ({n_ann / secs:,.0f} annotations/s), peak RSS {rss:,.0f} MB, output {size:.2f} GB",
+                  f"{secs:.1f} s ({n_ann / secs:,.0f} annotations/s; CPU {cpu:.1f} s, {n_ann / max(cpu, 1e-9):,.0f} "
+                  f"annotations per CPU-s), peak RSS {rss:,.0f} MB, output {size:.2f} GB",
                   flush=True)
         if args.reference:
             name = f"{args.split}.json"
