@@ -52,14 +52,22 @@ def project_points(points_cam: np.ndarray, K: np.ndarray) -> np.ndarray:
 def corners_to_xyxy(corners_cam: np.ndarray, K: np.ndarray, near: float = 0.05) -> np.ndarray:
     """2D bounds of projected corner sets, for boxes wholly in front of the camera.
 
-    corners_cam (..., 8, 3) m in the camera frame; K (3, 3) -> (..., 4) XYXY px, NaN where any corner
-    is nearer than ``near`` m (no near-plane clipping: :func:`project_boxes` does that, slower).
+    corners_cam (..., 8, 3) m in the camera frame (any number of points per set); K (3, 3) -> (..., 4)
+    XYXY px, NaN where any corner is nearer than ``near`` m (no near-plane clipping:
+    :func:`project_boxes` does that, slower).
+
+    The projection is :func:`project_points`'s (the same values); the bounds are reduced from one
+    (..., n) plane per coordinate, and no copy of the corners is made when every set is in front.
     """
     X = np.asarray(corners_cam, dtype=np.float64)
     ok = np.all(X[..., 2] >= near, axis=-1)
-    uv = project_points(np.where(ok[..., None, None], X, 1.0), K)
-    out = np.concatenate([uv.min(axis=-2), uv.max(axis=-2)], -1)
-    return np.where(ok[..., None], out, np.nan)
+    every = bool(ok.all())
+    uvw = np.einsum("...ij,...j->...i", np.asarray(K, dtype=np.float64), X if every else
+                    np.where(ok[..., None, None], X, 1.0))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u, v = uvw[..., 0] / uvw[..., 2], uvw[..., 1] / uvw[..., 2]
+    out = np.stack([u.min(axis=-1), v.min(axis=-1), u.max(axis=-1), v.max(axis=-1)], -1)
+    return out if every else np.where(ok[..., None], out, np.nan)
 
 
 def backproject_depth(

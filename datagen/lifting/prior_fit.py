@@ -140,6 +140,11 @@ def _ray_terms(
     return own, free
 
 
+# Elements per temporary of the grid's blocks: a block's dozen temporaries stay in the core's cache
+# (~0.5 MB each); larger blocks spend their time waiting on memory, not computing (2-3x slower).
+_CACHE_BLOCK = 1 << 16
+
+
 def _grid_ray_terms(
     opts: tuple[np.ndarray, np.ndarray, np.ndarray], P: np.ndarray, eps: np.ndarray, Dw: np.ndarray, rw: np.ndarray,
     epsw: np.ndarray, cap: float, chunk: int, y_points: np.ndarray | None = None,
@@ -150,6 +155,10 @@ def _grid_ray_terms(
     U[i] x Y[j] x V[k]. The slab test and the point-to-box distance factor over the axes, so the
     per-axis parts are computed once per interval and combined by broadcasting. y_points (nY, 2):
     the height intervals the point rays are tested against (default Y).
+
+    The same arithmetic as :func:`_ray_terms`, element by element (so the same values): the
+    grid is scored in blocks of at most ``chunk`` (and a cache-sized share of) box x ray pairs,
+    each block's terms written in place into reused buffers.
     """
     r = np.linalg.norm(P, axis=1)
     inv_p = _safe_inv(P / r[:, None])
@@ -167,38 +176,90 @@ def _grid_ray_terms(
     nU, nY, nV = (len(A) for A in opts)
     own = np.empty((nU, nY, nV))
     free = np.zeros((nU, nY, nV))
-    step = max(1, chunk // max(nY * nV * (P.shape[0] + Dw.shape[0]), 1))
-    for a in range(0, nU, step):
-        s = slice(a, a + step)
-        tn = np.maximum(np.maximum(ulo[s, None, None], ylo[None, :, None]), vlo[None, None])
-        tf = np.minimum(np.minimum(uhi[s, None, None], yhi[None, :, None]), vhi[None, None])
-        hit = (tn <= tf) & (tf > 0)
-        e_hit = np.abs(np.maximum(tn, 0.0) - r)
-        e_miss = np.sqrt(ud[s, None, None] + yd[None, :, None] + vd[None, None])
-        own[s] = np.minimum(np.where(hit, e_hit, e_miss) / eps, cap).mean(-1)
-        if Dw.shape[0]:
-            (wulo, wuhi, _, _), (wylo, wyhi, wyplo, wyphi), (wvlo, wvhi, _, _) = per_axis_w
-            # As _ray_terms: entering the box up to the points' top, or passing the grown box whole.
-            tn = np.maximum(np.maximum(wulo[s, None, None], wyplo[None, :, None]), wvlo[None, None])
-            tf = np.minimum(np.minimum(wuhi[s, None, None], wyphi[None, :, None]), wvhi[None, None])
-            through = np.where((tn <= tf) & (tf > 0), np.clip((rw - np.maximum(tn, 0.0)) / epsw - 1.0, 0.0, 1.0), 0.0)
-            if y_points is not None:
-                tn = np.maximum(np.maximum(wulo[s, None, None], wylo[None, :, None]), wvlo[None, None])
-                tf = np.minimum(np.minimum(wuhi[s, None, None], wyhi[None, :, None]), wvhi[None, None])
-                whole = np.clip((rw - tf) / epsw - 1.0, 0.0, 1.0)
-                through = np.maximum(through, np.where((tn <= tf) & (tf > 0), whole, 0.0))
-            free[s] = through.sum(-1)
+    N, Q = P.shape[0], Dw.shape[0]
+    block = max(1, min(chunk, _CACHE_BLOCK))
+    # Blocks of (s, ny, nV) boxes: whole U rows where they fit, else slices of Y within one row.
+    per_row = nY * nV * max(N, Q, 1)
+    s_u = max(1, block // per_row)
+    s_y = nY if s_u > 1 else max(1, min(nY, block // max(nV * max(N, Q, 1), 1)))
+    buf_p = [np.empty(s_u * s_y * nV * N) for _ in range(3)]
+    buf_w = [np.empty(s_u * s_y * nV * Q) for _ in range(4)]
+    hb = np.empty(s_u * s_y * nV * max(N, Q), dtype=bool)
+    hb2 = np.empty_like(hb)
+    if Q:
+        (wulo, wuhi, _, _), (wylo, wyhi, wyplo, wyphi), (wvlo, wvhi, _, _) = per_axis_w
+
+    def slab(lo_a, lo_b, lo_c, hi_a, hi_b, hi_c, tn, tf, hit, tmp):
+        """tn, tf: the entry and exit of the rays (max of the lows, min of the highs); hit: they meet."""
+        np.maximum(np.maximum(lo_a, lo_b), lo_c, out=tn)
+        np.minimum(np.minimum(hi_a, hi_b), hi_c, out=tf)
+        np.less_equal(tn, tf, out=hit)
+        np.greater(tf, 0, out=tmp)
+        hit &= tmp
+
+    for a in range(0, nU, s_u):
+        su = slice(a, a + s_u)
+        for b in range(0, nY, s_y):
+            sy = slice(b, b + s_y)
+            shape = (min(a + s_u, nU) - a, min(b + s_y, nY) - b, nV)
+            n_box = shape[0] * shape[1] * nV
+            if N:
+                tn, tf, e = (x[:n_box * N].reshape(*shape, N) for x in buf_p)
+                hit, tmp = (x[:n_box * N].reshape(*shape, N) for x in (hb, hb2))
+                slab(ulo[su, None, None], ylo[None, sy, None], vlo[None, None], uhi[su, None, None],
+                     yhi[None, sy, None], vhi[None, None], tn, tf, hit, tmp)
+                # e_hit = |max(tn, 0) - r| where the ray hits, else e_miss = the point's distance to the box.
+                np.maximum(tn, 0.0, out=tn)
+                tn -= r
+                np.abs(tn, out=tn)
+                np.add(ud[su, None, None] + yd[None, sy, None], vd[None, None], out=e)
+                np.sqrt(e, out=e)
+                np.copyto(e, tn, where=hit)
+                e /= eps
+                np.minimum(e, cap, out=e)
+                own[su, sy] = e.mean(-1)
+            if Q:
+                tn, tf, thr, whole = (x[:n_box * Q].reshape(*shape, Q) for x in buf_w)
+                hit, tmp = (x[:n_box * Q].reshape(*shape, Q) for x in (hb, hb2))
+                # As _ray_terms: entering the box up to the points' top, or passing the grown box whole.
+                slab(wulo[su, None, None], wyplo[None, sy, None], wvlo[None, None], wuhi[su, None, None],
+                     wyphi[None, sy, None], wvhi[None, None], tn, tf, hit, tmp)
+                np.maximum(tn, 0.0, out=tn)
+                np.subtract(rw, tn, out=thr)
+                thr /= epsw
+                thr -= 1.0
+                np.clip(thr, 0.0, 1.0, out=thr)
+                np.copyto(thr, 0.0, where=np.logical_not(hit, out=tmp))
+                if y_points is not None:
+                    slab(wulo[su, None, None], wylo[None, sy, None], wvlo[None, None], wuhi[su, None, None],
+                         wyhi[None, sy, None], wvhi[None, None], tn, tf, hit, tmp)
+                    np.subtract(rw, tf, out=whole)
+                    whole /= epsw
+                    whole -= 1.0
+                    np.clip(whole, 0.0, 1.0, out=whole)
+                    np.copyto(whole, 0.0, where=np.logical_not(hit, out=tmp))
+                    np.maximum(thr, whole, out=thr)
+                free[su, sy] = thr.sum(-1)
     return own, free
 
 
 def _projected_xyxy(lo: np.ndarray, hi: np.ndarray, theta: float, Rw: np.ndarray, K: np.ndarray,
                     near: float = 0.05) -> np.ndarray:
-    """2D boxes (M, 4) px of box-frame boxes lo, hi (M, 3) m; NaN where a corner is nearer than ``near``."""
-    sel = np.array([[(k >> a) & 1 for a in range(3)] for k in range(8)], dtype=bool)  # (8, 3) corner picks
-    C = np.where(sel[None], hi[:, None, :], lo[:, None, :])  # (M, 8, 3) box frame
+    """2D boxes (M, 4) px of box-frame boxes lo, hi (M, 3) m; NaN where a corner is nearer than ``near``.
+
+    Corner k picks hi along box-frame axis a where bit a of k is set (the unit-box order), written
+    per axis as (M, v-bit, y-bit, u-bit) planes.
+    """
     c, s = np.cos(theta), np.sin(theta)
-    Xw = np.stack([C[..., 0] * c - C[..., 2] * s, C[..., 1], C[..., 0] * s + C[..., 2] * c], -1)
-    return corners_to_xyxy(Xw @ Rw, K, near)  # world -> camera: x_cam = Rw.T x_w, row-vector form x_w @ Rw
+    M = lo.shape[0]
+    uu = np.stack([lo[:, 0], hi[:, 0]], -1)[:, None, None, :]  # (M, 1, 1, 2) over the u bit
+    vv = np.stack([lo[:, 2], hi[:, 2]], -1)[:, :, None, None]  # (M, 2, 1, 1) over the v bit
+    Xw = np.empty((M, 2, 2, 2, 3))
+    Xw[..., 0] = uu * c - vv * s
+    Xw[..., 1] = np.stack([lo[:, 1], hi[:, 1]], -1)[:, None, :, None]
+    Xw[..., 2] = uu * s + vv * c
+    # world -> camera: x_cam = Rw.T x_w, row-vector form x_w @ Rw
+    return corners_to_xyxy(Xw.reshape(M, 8, 3) @ Rw, K, near)
 
 
 def _box_terms(proj: np.ndarray, box: np.ndarray, rect: np.ndarray | None, tol: float) -> tuple[np.ndarray, ...]:
