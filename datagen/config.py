@@ -17,6 +17,7 @@ import hashlib
 import json
 import os
 import re
+import tomllib
 from pathlib import Path
 from typing import Annotated, Any, Literal
 from urllib.parse import urlsplit
@@ -391,6 +392,13 @@ def _read_toml(path: Path) -> dict[str, Any]:
     except OSError as e:
         raise ConfigError(f"{path}: cannot read: {e.strerror or e}") from None
     try:
+        # The standard library's parser reads a valid file several times faster than tomlkit (each
+        # worker reads datagen.toml once per shard); tomlkit, which keeps comments for writing, gives
+        # the error's line and column, and decides when the two disagree.
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError:
+        pass
+    try:
         return tomlkit.parse(text).unwrap()
     except tomlkit.exceptions.ParseError as e:
         why = re.sub(r" at line \d+ col \d+$", "", str(e)).rstrip(".")
@@ -400,8 +408,10 @@ def _read_toml(path: Path) -> dict[str, Any]:
 
 
 def _file_origins(node: dict[str, Any], label: str, origins: Origins, prefix: Key = ()) -> None:
+    # A file's keys are distinct and each is set before those below it, so nothing is replaced:
+    # written directly (Origins.set scans every key, quadratic over a full datagen.toml).
     for k, v in node.items():
-        origins.set((*prefix, k), label)
+        origins.by_key[(*prefix, k)] = label
         if isinstance(v, dict):
             _file_origins(v, label, origins, (*prefix, k))
 

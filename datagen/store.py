@@ -46,6 +46,10 @@ from schemas.arrow import SCHEMA_VERSION_KEY
 CATALOG_FILE = "catalog.duckdb"
 EMPTY_PART = "_schema.parquet"
 
+# (path, size, mtime_ns, schema version) of the parts whose version this process has checked.
+_CHECKED_PARTS: set[tuple] = set()
+
+
 class WorkspaceError(RuntimeError):
     """A workspace that is missing, malformed, or holds data this version cannot read."""
 
@@ -219,6 +223,17 @@ class Workspace:
         """Raise SchemaVersionError naming the part whose schema version differs from this code's."""
         model = table_model(table)
         files = list(files) if files is not None else self.parts(table)
+        # A part already checked by this process, unchanged since (path, size, mtime), is not read again:
+        # every shard of a stage reads its inputs, and the footer reads were a fixed cost per shard.
+        stamps = {}
+        for f in files:
+            try:
+                st = os.stat(f)
+            except OSError:
+                stamps[f] = None  # reported by the read below
+                continue
+            stamps[f] = (str(f), st.st_size, st.st_mtime_ns, model.schema_version)
+        files = [f for f in files if stamps[f] is None or stamps[f] not in _CHECKED_PARTS]
         if not files:
             return
         con = duckdb.connect()
@@ -226,6 +241,7 @@ class Workspace:
             "SELECT file_name, value FROM parquet_kv_metadata(?) WHERE key = ?",
             [[str(f) for f in files], SCHEMA_VERSION_KEY],
         ).fetchall()
+        con.close()
         found = {Path(f).name: v for f, v in rows}
         for f in files:
             v = found.get(Path(f).name)
@@ -235,6 +251,8 @@ class Workspace:
                     f"{f}: part of table {table!r} has schema version {version}, this datagen reads "
                     f"version {model.schema_version}; rerun the stage that writes it with --force"
                 )
+            if stamps[f] is not None:
+                _CHECKED_PARTS.add(stamps[f])
 
     def connect(self, memory_limit: str | None = None, threads: int = 0,
                 preserve_order: bool = True, skip: Iterable[Path] = ()) -> duckdb.DuckDBPyConnection:
