@@ -26,6 +26,8 @@ import traceback
 from dataclasses import dataclass
 from typing import Any
 
+from threadpoolctl import threadpool_limits
+
 from datagen.engine.contract import TABLE_SHARD, ShardStage, error_of, get_stage, is_transient
 from datagen.store import Workspace, shard_part_name
 from schemas import BackendLoadRow, ErrorRow, Row, StageRunRow, rows_to_table
@@ -80,10 +82,30 @@ def _stage_instance(ws: Workspace, stage_name: str, config, shard: int) -> tuple
     return stage, tuple(r.backend for r in loads)
 
 
+def blas_threads(stage_name: str, config) -> int:
+    """BLAS threads a worker of ``stage_name`` runs with: the cores its stage asks for (``cpus``, at
+    least 1). The lifting's numpy works on small matrices (3 x 3 rotations, L-BFGS-B's vectors), where
+    a BLAS pool spread over the machine's cores spends more than it computes, and on a shared host
+    makes every call wait for a descheduled thread (translate: 3x the CPU time with 2 threads)."""
+    try:
+        cpus = get_stage(stage_name).resources_for(config).cpus
+    except Exception:  # noqa: BLE001 - a stage that cannot say: one core, as the default Resources
+        cpus = 1.0
+    return max(1, int(round(cpus)))
+
+
 def execute_shard(ws_root: str, stage_name: str, shard: int, overrides: list[str], input_key: str) -> ShardOutcome:
-    """Run one shard of a shard stage and record it. Runs in worker processes (local or Ray)."""
+    """Run one shard of a shard stage and record it. Runs in worker processes (local or Ray), with
+    the process's BLAS pool limited to the stage's cores (:func:`blas_threads`) while it runs."""
     ws = Workspace.open(ws_root)
     config = ws.config(overrides)
+    # Set here, not from OMP_NUM_THREADS: the BLAS library was loaded (and sized its pool) with numpy,
+    # before any worker initializer could set the variable.
+    with threadpool_limits(limits=blas_threads(stage_name, config), user_api="blas"):
+        return _execute_shard(ws, stage_name, shard, config, input_key)
+
+
+def _execute_shard(ws: Workspace, stage_name: str, shard: int, config, input_key: str) -> ShardOutcome:
     t0 = time.perf_counter()
     loads: tuple[str, ...] = ()
     try:
