@@ -93,7 +93,7 @@ def test_fast_path_is_used_on_the_installed_scikit_learn():
     lo, hi = clustering.FAST_PATH_SKLEARN
     if not lo <= release < hi:
         pytest.skip(f"scikit-learn {sklearn.__version__} is outside the fast path's tested range")
-    assert clustering._FAST is not None, clustering.FAST_PATH_OFF_REASON
+    assert clustering.fast_kernels() is not None, clustering.FAST_PATH_OFF_REASON
 
 
 @pytest.mark.parametrize("error", [TypeError("mst_from_data_matrix() takes 3 arguments"), AttributeError("dtype"),

@@ -11,7 +11,6 @@ Deterministic (no random choice).
 from __future__ import annotations
 
 import numpy as np
-from sklearn.cluster import DBSCAN
 
 from datagen.geometry.camera import backproject_depth
 from datagen.geometry.gravity import gravity_aligned_frame
@@ -48,6 +47,8 @@ def fit_tight_pca_baseline(
     P, _ = backproject_depth(D, Kc, stride=stride)
     if P.shape[0] < cfg.min_points:
         raise ValueError(f"too few points: {P.shape[0]} in the box < {cfg.min_points}")
+    from sklearn.cluster import DBSCAN  # here, not at import: every stage's worker imports this module
+
     labels = DBSCAN(eps=cfg.dbscan_eps_m, min_samples=cfg.dbscan_min_samples).fit_predict(P)
     if np.any(labels >= 0):
         Q = P[labels == np.argmax(np.bincount(labels[labels >= 0]))]

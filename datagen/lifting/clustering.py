@@ -61,7 +61,19 @@ def _load_fast_path() -> tuple[object | None, str | None]:
 
 
 # The kernels, or None; and why not (outside the tested range: silently; a failure: warned once).
-_FAST, FAST_PATH_OFF_REASON = _load_fast_path()
+# Loaded at the first clustering, not at import: importing scikit-learn takes 1-3 s, and every stage's
+# worker imports this module (through the stages' entry points) while only the candidates stage clusters.
+_NOT_LOADED = object()
+_FAST: object = _NOT_LOADED
+FAST_PATH_OFF_REASON: str | None = None
+
+
+def fast_kernels() -> object | None:
+    """The fast path's kernels (loaded on the first call), or None when the public estimator is used."""
+    global _FAST, FAST_PATH_OFF_REASON
+    if _FAST is _NOT_LOADED:
+        _FAST, FAST_PATH_OFF_REASON = _load_fast_path()
+    return _FAST
 
 
 def _fall_back(why: str) -> None:
@@ -100,7 +112,7 @@ def hdbscan_labels(
     P = np.ascontiguousarray(points, dtype=np.float64)
     if min_cluster_size < 2:
         raise ValueError(f"min_cluster_size must be >= 2, got {min_cluster_size}")
-    if _FAST is not None:
+    if fast_kernels() is not None:
         try:
             return _fast_labels(P, min_cluster_size, min_samples, allow_single_cluster, core_distances)
         except Exception as e:  # noqa: BLE001 - a changed private kernel, whatever it raises

@@ -23,13 +23,16 @@ search works in the gravity-aligned frame of :func:`datagen.geometry.gravity.gra
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-import trimesh
 from scipy.spatial import cKDTree
 
 from datagen.geometry.gravity import gravity_aligned_frame
 from datagen.lifting.ransac_pca import FitResult, footprint_box
+
+if TYPE_CHECKING:
+    import trimesh
 
 __all__ = ["MeshAlignment", "UprightRectangle", "align_mesh_to_points", "box_from_model_mesh", "gravity_aligned_box",
            "hull_points",
@@ -43,6 +46,8 @@ def hull_points(points: np.ndarray) -> np.ndarray:
     P = P[np.all(np.isfinite(P), axis=1)]
     if P.shape[0] < 4:
         return P
+    import trimesh  # here, not at import (0.5 s): every stage's worker imports this module
+
     try:
         hull = trimesh.PointCloud(P).convex_hull
     except Exception:  # noqa: BLE001 - qhull refuses flat or degenerate sets: all points bound the box then
@@ -240,6 +245,8 @@ def align_mesh_to_points(mesh: trimesh.Trimesh, points: np.ndarray, K: np.ndarra
     faces = np.asarray(mesh.faces)
     s, t = 1.0, np.zeros(3)
 
+    import trimesh
+
     def placed(scale: float, shift: np.ndarray) -> trimesh.Trimesh:
         return trimesh.Trimesh(vertices=centre + scale * (V0 - centre) + shift, faces=faces, process=False)
 
@@ -287,6 +294,8 @@ def box_from_model_mesh(vertices: np.ndarray, faces: np.ndarray, points: np.ndar
     map (camera frame); K (3, 3) px and image_size (w, h) of that depth map; gravity (3,) down.
     Diagnostics add ``mesh_scale``, ``mesh_shift_m`` and ``mesh_residual_m`` of the alignment.
     """
+    import trimesh
+
     mesh = trimesh.Trimesh(vertices=np.asarray(vertices, dtype=np.float64), faces=np.asarray(faces), process=False)
     V = np.asarray(mesh.vertices)
     diag = {"mesh_scale": 1.0, "mesh_shift_m": 0.0, "mesh_residual_m": float("nan")}

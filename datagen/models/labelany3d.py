@@ -28,11 +28,10 @@ Per object with a mask:
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
-import trimesh
 from pydantic import Field
 
 from datagen.config import Config, Section
@@ -43,6 +42,9 @@ from datagen.lifting.mesh_box import align_mesh_to_points, gravity_aligned_box
 from datagen.lifting.ransac_pca import FitResult
 from datagen.models.base import CandidateGenerator
 from datagen.models.model_inputs import load_rgb, original_box, original_mask, to_numpy
+
+if TYPE_CHECKING:
+    import trimesh
 
 __all__ = ["LabelAny3dConfig", "LabelAny3dGenerator", "object_crop", "place_canonical_mesh"]
 
@@ -100,6 +102,8 @@ def place_canonical_mesh(mesh: trimesh.Trimesh, points: np.ndarray, K: np.ndarra
     # Start at the points' size: the model's frame is normalised, the depth is metric.
     s0 = float(np.linalg.norm(P.max(0) - P.min(0))) / max(float(np.linalg.norm(V0.max(0) - V0.min(0))), 1e-9)
 
+    import trimesh  # here, not at import: the registry imports every backend's module
+
     def placed(yaw: float, its: int, samples: int) -> tuple[float, np.ndarray, float]:
         V = (s0 * V0) @ upright_rotation(gravity, yaw).T + np.median(P, axis=0)
         al = align_mesh_to_points(trimesh.Trimesh(vertices=V, faces=mesh.faces, process=False), P, K, image_size,
@@ -149,6 +153,8 @@ class LabelAny3dGenerator(CandidateGenerator):
             res = self.model.run(Image.fromarray(crop, "RGBA"), seed=int(t.rng.integers(0, 2**31 - 1)),
                                  formats=["mesh"])
             m = res["mesh"][0]
+            import trimesh
+
             mesh = trimesh.Trimesh(vertices=to_numpy(m.vertices), faces=to_numpy(m.faces).astype(np.int64),
                                    process=False)
             out.append(self.box_of_mesh(mesh, t, image))
