@@ -52,14 +52,22 @@ def project_points(points_cam: np.ndarray, K: np.ndarray) -> np.ndarray:
 def corners_to_xyxy(corners_cam: np.ndarray, K: np.ndarray, near: float = 0.05) -> np.ndarray:
     """2D bounds of projected corner sets, for boxes wholly in front of the camera.
 
-    corners_cam (..., 8, 3) m in the camera frame; K (3, 3) -> (..., 4) XYXY px, NaN where any corner
-    is nearer than ``near`` m (no near-plane clipping: :func:`project_boxes` does that, slower).
+    corners_cam (..., 8, 3) m in the camera frame (any number of points per set); K (3, 3) -> (..., 4)
+    XYXY px, NaN where any corner is nearer than ``near`` m (no near-plane clipping:
+    :func:`project_boxes` does that, slower).
+
+    The projection is :func:`project_points`'s (the same values); the bounds are reduced from one
+    (..., n) plane per coordinate, and no copy of the corners is made when every set is in front.
     """
     X = np.asarray(corners_cam, dtype=np.float64)
     ok = np.all(X[..., 2] >= near, axis=-1)
-    uv = project_points(np.where(ok[..., None, None], X, 1.0), K)
-    out = np.concatenate([uv.min(axis=-2), uv.max(axis=-2)], -1)
-    return np.where(ok[..., None], out, np.nan)
+    every = bool(ok.all())
+    uvw = np.einsum("...ij,...j->...i", np.asarray(K, dtype=np.float64), X if every else
+                    np.where(ok[..., None, None], X, 1.0))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u, v = uvw[..., 0] / uvw[..., 2], uvw[..., 1] / uvw[..., 2]
+    out = np.stack([u.min(axis=-1), v.min(axis=-1), u.max(axis=-1), v.max(axis=-1)], -1)
+    return out if every else np.where(ok[..., None], out, np.nan)
 
 
 def backproject_depth(
@@ -157,12 +165,15 @@ class ProjectedBoxes:
     outside_fraction (N,) in [0, 1]: share of unclipped_xyxy's area outside the image rectangle
         (1 where there is no projection; 0/1 for a zero-area box inside/outside). NaN when no
         image size was given.
+    corners (N, 8, 3) m: the boxes' corners in the camera frame (:func:`box_corners`), which the
+        projection computed anyway.
     """
 
     unclipped_xyxy: np.ndarray
     clipped_xyxy: np.ndarray
     behind_camera: np.ndarray
     outside_fraction: np.ndarray
+    corners: np.ndarray | None = None
 
     @property
     def visible(self) -> np.ndarray:
@@ -210,7 +221,7 @@ def project_boxes(
     behind = (centre_z <= 0) | ~any_kept
 
     if image_size is None:
-        return ProjectedBoxes(unclipped, unclipped.copy(), behind, np.full(n, np.nan))
+        return ProjectedBoxes(unclipped, unclipped.copy(), behind, np.full(n, np.nan), corners)
 
     clipped = clip_boxes_xyxy(unclipped, image_size)
     area = (unclipped[:, 2] - unclipped[:, 0]) * (unclipped[:, 3] - unclipped[:, 1])
@@ -220,7 +231,7 @@ def project_boxes(
     hits = np.all(np.isfinite(clipped), axis=-1)
     frac = np.where(area > 0, frac, np.where(hits, 0.0, 1.0))
     frac = np.where(any_kept, np.clip(frac, 0.0, 1.0), 1.0)
-    return ProjectedBoxes(unclipped, clipped, behind, frac)
+    return ProjectedBoxes(unclipped, clipped, behind, frac, corners)
 
 
 def scale_intrinsics(K: np.ndarray, sx: float | np.ndarray, sy: float | np.ndarray) -> np.ndarray:
