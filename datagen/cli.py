@@ -39,6 +39,12 @@ app.add_typer(backends_app, name="backends")
 candidates_app = typer.Typer(help="Candidates computed elsewhere (a model run as its own job): import them.",
                              no_args_is_help=True)
 app.add_typer(candidates_app, name="candidates")
+scorer_app = typer.Typer(help="The geometric candidate scorer (no VLM): fit its model on workspaces with ground truth.",
+                         no_args_is_help=True)
+app.add_typer(scorer_app, name="scorer")
+vlm_app = typer.Typer(help="Data for VLM scorers: fine-tuning sets built from workspaces with ground truth.",
+                      no_args_is_help=True)
+app.add_typer(vlm_app, name="vlm")
 
 # Not cut to 80 columns when piped (datagen.console); tables and --json go to stdout, the rest to stderr.
 console = make_console()
@@ -773,6 +779,68 @@ def eval_geometry_cmd(
     print_rows([{"backend": k, **{f"abs_rel_{m}": v["abs_rel"].get(m) for m in ("n", "mean", "median")},
                  **{f"delta1_{m}": v["delta1"].get(m) for m in ("mean",)}} for k, v in report["depth"].items()],
                title="depth")
+
+
+@scorer_app.command("fit")
+def scorer_fit_cmd(
+    workspaces: Annotated[list[Path], typer.Option("-w", "--workspace", help="workspace with 3D ground truth "
+                                                   "(synth, omni3d ingests); repeatable")],
+    out: Annotated[Path | None, typer.Option("--out", help="model file to write (default: "
+                                             "<first workspace>/models/scorer_geometric.json)")] = None,
+    c: Annotated[float, typer.Option("--C", help="inverse L2 strength of the logistic regressions")] = 1.0,
+    as_json: JsonOpt = False,
+) -> None:
+    """Refit the geometric scorer on the final candidates with ground truth (labels from their error
+    against GT, by the bins of datagen.scoring.labels) and write the model with its training-data hash.
+    Use it with --set vlm_score.geometric.model=FILE (or that key in datagen.toml).
+
+    Example: datagen scorer fit -w ws-a -w ws-b --out models/scorer.json
+    """
+    from datagen.scoring.model import fit_workspaces
+
+    wss = [_open(w) for w in workspaces]
+    out = out or wss[0].root / "models" / "scorer_geometric.json"
+    try:
+        model = fit_workspaces([w.root for w in wss], out, C=c)
+    except (ValueError, RuntimeError) as e:
+        _fail(str(e), EXIT_FAILED)
+    tr = model.training
+    if as_json:
+        print(json.dumps({"out": str(out), **tr}))
+        return
+    console.print(f"fitted on {tr['n_candidates']} candidates of {tr['n_annotations']} annotations; "
+                  f"data hash {tr['data_hash'][:12]}; wrote {out}", markup=False, highlight=False)
+    print_rows([{"criterion": k, **v} for k, v in tr["label_counts"].items()], title="training labels (0 / 1 / 2)")
+
+
+@vlm_app.command("make-sft")
+def vlm_make_sft_cmd(
+    workspace: WorkspaceOpt = None,
+    out: Annotated[Path, typer.Option("--out", help="folder to write: images/, train.jsonl, manifest.json")] = Path(
+        "sft"),
+    per_object: Annotated[int, typer.Option("--per-object", help="perturbed boxes per object with GT")] = 6,
+    seed: Annotated[int, typer.Option("--seed", help="seed of every random choice (same seed: same files)")] = 0,
+    as_json: JsonOpt = False,
+) -> None:
+    """A fine-tuning set for a VLM scorer: per object with a GT box, perturbed boxes labelled by the
+    scorer's bins, their wireframe crops and chat records (image, the vlm_score prompt, the JSON
+    answer), balanced across totals, with a manifest of counts.
+
+    Example: datagen vlm make-sft -w ws --out sft --per-object 6 --seed 0
+    """
+    from datagen.scoring.sft import make_sft
+
+    ws = _open(workspace)
+    try:
+        manifest = make_sft(ws, out, per_object=per_object, seed=seed)
+    except (ValueError, NotImplementedError) as e:
+        _fail(str(e), EXIT_FAILED)
+    if as_json:
+        print(json.dumps(manifest))
+        return
+    console.print(f"{manifest['records']} records of {manifest['objects']} objects in {out} "
+                  f"(prompt {manifest['prompt_version']})", markup=False, highlight=False)
+    print_rows([{"total": k, "records": v} for k, v in manifest["by_total"].items()], title="records per total")
 
 
 @eval_app.command("predictions")
