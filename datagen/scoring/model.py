@@ -4,8 +4,11 @@ Fitting (``datagen scorer fit``, :func:`fit_model`) needs scikit-learn and works
 (``datagen synth`` ingests, Omni3D ingests): every final candidate with a GT box is one training row,
 its features from :mod:`datagen.scoring.features`, its labels from its error against GT by the bins
 of :mod:`datagen.scoring.labels`. Features are standardised; each criterion gets
-``LogisticRegression`` (lbfgs, L2, ``C``, balanced class weights so rare bad boxes count), or a
-constant when its labels have one class.
+``LogisticRegression`` (lbfgs, L2, ``C``, balanced class weights so rare bad boxes count). A criterion
+whose training labels have one class has nothing to learn from: ``tilt`` then bins its direct
+measurement (``tilt_deg``, the angle between the box's up axis and gravity) with the label bins
+(synthetic scenes' boxes are all upright, so this is what the shipped model does); any other such
+criterion is that constant.
 
 The model is a small JSON file (no pickle: it loads with numpy alone, on any scikit-learn version):
 feature names, standardisation, per criterion the classes, coefficients and intercepts, and a
@@ -31,12 +34,14 @@ import pyarrow as pa
 
 from datagen.evaluation.candidates import EVAL_SQL, _np
 from datagen.scoring.features import BASE_FEATURES, compute_features, feature_matrix
-from datagen.scoring.labels import BINS, CRITERIA, GRADED, box_errors, labels_from_errors
+from datagen.scoring.labels import BINS, CRITERIA, GRADED, box_errors, label_of, labels_from_errors
 from datagen.store import Workspace
 
 MODEL_VERSION = 1
 DEFAULT_MODEL_PATH = Path(__file__).with_name("geometric_default.json")
 CATEGORY_SIZE_FACTOR = 5.0
+# Criteria with a direct measurement in the label's own unit: used when the training set has one class.
+RULE_FEATURES = {"tilt": "tilt_deg"}
 
 
 @dataclass
@@ -44,6 +49,9 @@ class CriterionModel:
     classes: list[int]
     coef: np.ndarray  # (n_classes, n_features) or (1, n_features) for two classes
     intercept: np.ndarray
+    # A direct measurement binned like the labels, used where the training labels had one class
+    # (tilt on synthetic scenes, whose boxes are all upright): the feature's name, or None.
+    rule_feature: str | None = None
 
     def proba(self, Z: np.ndarray) -> np.ndarray:
         """(n, n_features) standardised -> (n, n_classes) probabilities."""
@@ -73,8 +81,8 @@ class GeometricModel:
             "kind": "datagen.scorer.geometric", "version": MODEL_VERSION, "features": self.features,
             "mean": self.mean.tolist(), "scale": self.scale.tolist(),
             "category_size_factor": self.category_size_factor,
-            "criteria": {c: {"classes": m.classes, "coef": m.coef.tolist(), "intercept": m.intercept.tolist()}
-                         for c, m in self.criteria.items()},
+            "criteria": {c: {"classes": m.classes, "coef": m.coef.tolist(), "intercept": m.intercept.tolist(),
+                             "rule_feature": m.rule_feature} for c, m in self.criteria.items()},
             "training": self.training,
         }
 
@@ -101,7 +109,8 @@ class GeometricModel:
         if missing:
             raise ValueError(f"{path}: model lacks criteria {missing}")
         crit = {c: CriterionModel([int(k) for k in m["classes"]], np.asarray(m["coef"], np.float64),
-                                  np.asarray(m["intercept"], np.float64)) for c, m in d["criteria"].items()}
+                                  np.asarray(m["intercept"], np.float64), m.get("rule_feature"))
+                for c, m in d["criteria"].items()}
         return cls(list(d["features"]), np.asarray(d["mean"], np.float64), np.asarray(d["scale"], np.float64),
                    crit, d.get("training", {}), float(d.get("category_size_factor", CATEGORY_SIZE_FACTOR)))
 
@@ -122,6 +131,10 @@ class GeometricModel:
         out: dict[str, np.ndarray] = {}
         for c in GRADED:
             m = self.criteria[c]
+            if m.rule_feature is not None:
+                out[c] = label_of(c, feats[m.rule_feature])
+                out[f"expected_{c}"] = out[c].astype(np.float64)
+                continue
             p = m.proba(Z)
             cls = np.asarray(m.classes)
             out[c] = cls[np.argmax(p, axis=1)].astype(np.int64)
@@ -219,7 +232,8 @@ def fit_model(data: TrainingSet, C: float = 1.0, seeds: list[int] | None = None)
         y = labels[c]
         classes = sorted({int(v) for v in y})
         if len(classes) == 1:
-            crit[c] = CriterionModel(classes, np.zeros((1, len(names))), np.zeros(1))
+            # Nothing to learn from: bin the direct measurement where there is one, else the constant.
+            crit[c] = CriterionModel(classes, np.zeros((1, len(names))), np.zeros(1), RULE_FEATURES.get(c))
             continue
         clf = LogisticRegression(C=C, max_iter=5000, class_weight="balanced")
         clf.fit(Z, y)

@@ -18,6 +18,7 @@ from datagen.models.registry import evaluation_only_generators
 from datagen.scoring.features import candidate_features
 from datagen.scoring.labels import CRITERIA, GRADED, total_bin
 from datagen.scoring.model import GeometricModel, training_set
+from datagen.selection import select_sql
 from datagen.sqltext import sql_list
 from datagen.store import Workspace
 
@@ -84,7 +85,7 @@ def evaluate_scorer(workspaces: list[Workspace], model: GeometricModel | None = 
     - ``spearman``: Spearman's rho between total and IoU;
     - ``selection``: per annotation the highest total (ties: expected total), kept when > ``threshold``
       (``vlm_select``): the share of annotations selected and the median IoU of the kept boxes, beside
-      the ``select`` stage's policy rows (method policy) over the same annotations;
+      the policy selection (the ``select`` stage's query) over the same annotations;
     - ``rejection_by_bin``: share with IoU < 0.25 per total bin (<7, 7, 8, 9, 10, 11) and counts.
     """
     model = model or GeometricModel.load()
@@ -96,7 +97,8 @@ def evaluate_scorer(workspaces: list[Workspace], model: GeometricModel | None = 
         prefix = f"{ws.root}#"
         keep |= np.array([str(a).startswith(prefix) and c in scored
                           for a, c in zip(data.annotation_id, data.candidate_id, strict=True)])
-        for r in ws.query("SELECT annotation_id, candidate_id FROM selections WHERE method = 'policy'").to_pylist():
+        # The policy selection computed afresh (the select stage's own query), whatever tables hold it.
+        for r in ws.query(select_sql(ws.config()["select"])).to_pylist():
             policy[prefix + r["annotation_id"]] = r["candidate_id"]
     feats = {k: v[keep] for k, v in data.X_feats.items()}
     pred = model.predict(feats, data.generators[keep])
