@@ -210,7 +210,8 @@ def data_hash(X: np.ndarray, labels: dict[str, np.ndarray], names: list[str]) ->
     return h.hexdigest()
 
 
-def fit_model(data: TrainingSet, C: float = 1.0, seeds: list[int] | None = None) -> GeometricModel:
+def fit_model(data: TrainingSet, C: float = 1.0, seeds: list[int] | None = None,
+              class_weight: str | None = "balanced") -> GeometricModel:
     """Fit one classifier per graded criterion on ``data`` (needs scikit-learn)."""
     try:
         import sklearn
@@ -235,7 +236,7 @@ def fit_model(data: TrainingSet, C: float = 1.0, seeds: list[int] | None = None)
             # Nothing to learn from: bin the direct measurement where there is one, else the constant.
             crit[c] = CriterionModel(classes, np.zeros((1, len(names))), np.zeros(1), RULE_FEATURES.get(c))
             continue
-        clf = LogisticRegression(C=C, max_iter=5000, class_weight="balanced")
+        clf = LogisticRegression(C=C, max_iter=5000, class_weight=class_weight)
         clf.fit(Z, y)
         crit[c] = CriterionModel([int(k) for k in clf.classes_], clf.coef_.astype(np.float64),
                                  clf.intercept_.astype(np.float64))
@@ -243,6 +244,7 @@ def fit_model(data: TrainingSet, C: float = 1.0, seeds: list[int] | None = None)
     training = {"data_hash": data_hash(X, labels, names), "n_candidates": int(len(X)),
                 "n_annotations": int(len(set(data.annotation_id.tolist()))), "workspaces": data.workspaces,
                 "label_counts": counts, "bins": {k: list(v) for k, v in BINS.items()}, "C": C,
+                "class_weight": class_weight,
                 "sklearn": sklearn.__version__, "generators": gens}
     if seeds is not None:
         training["synth_seeds"] = seeds
