@@ -106,8 +106,8 @@ def test_backend_scores_rows_of_the_candidate_scores_table(ws):
         CandidateScoreRow.model_validate(r)  # six sub-scores in range, total the sum
         assert r["scorer"] == "geometric" and r["model"] == GeometricModel.load().name
         assert json.loads(r["reply"])["data_hash"] == GeometricModel.load().data_hash
-    with pytest.raises(KeyError, match="not among the final candidates"):
-        scorer.score([{"candidate_id": "nope|ransac_pca"}])
+    assert scorer.score([{"candidate_id": "nope|ransac_pca"}, {"candidate_id": ids[0]}])[0] is None
+    assert scorer.bad[-1].kind == "not_scorable" and scorer.bad[-1].key == "nope|ransac_pca"
 
 
 def test_category_is_zero_only_when_the_prior_rules_the_size_out(ws):

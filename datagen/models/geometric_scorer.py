@@ -61,18 +61,24 @@ class GeometricScorer(Scorer):
             self.setup()
         return self._model
 
-    def score(self, batch: list[dict[str, Any]]) -> list[dict[str, float]]:
+    def score(self, batch: list[dict[str, Any]]) -> list[dict[str, Any] | None]:
         """Per candidate (dicts with ``candidate_id``, final candidates of this backend's workspace), the
-        ``candidate_scores`` fields: the six sub-scores, total, model and reply; in the batch's order."""
+        ``candidate_scores`` fields: the six sub-scores, total, model and reply; in the batch's order.
+        A candidate that is not a final candidate with a geometry row gets None and an ``errors`` row
+        in ``self.bad`` (kind ``not_scorable``)."""
         from datagen.scoring.score import score_candidates
+        from schemas import ErrorRow
 
         if self.ws is None:
             raise RuntimeError("scorer backend 'geometric' reads the candidates' measurements from a workspace: "
                                "construct it with ws=")
+        if not hasattr(self, "bad"):
+            self.bad: list[ErrorRow] = []
         ids = [str(r["candidate_id"]) for r in batch]
         got = {r["candidate_id"]: r for r in score_candidates(self.ws, ids, self.model)}
-        missing = [c for c in ids if c not in got]
-        if missing:
-            raise KeyError(f"{self.ws.root}: candidates not among the final candidates (with geometry): "
-                           f"{missing[:5]}")
-        return [got[c] for c in ids]
+        for c in ids:
+            if c not in got:
+                self.bad.append(ErrorRow(stage="vlm_score", key=c, kind="not_scorable",
+                                         message=f"{self.ws.root}: candidate {c} is not a final candidate with a "
+                                         "geometry row; the geometric scorer has no measurements of it"))
+        return [got.get(c) for c in ids]
