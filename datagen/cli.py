@@ -842,7 +842,7 @@ def vlm_make_sft_cmd(
     ws = _open(workspace)
     try:
         manifest = make_sft(ws, out, per_object=per_object, seed=seed)
-    except (ValueError, NotImplementedError) as e:
+    except (ValueError, KeyError) as e:
         _fail(str(e), EXIT_FAILED)
     if as_json:
         print(json.dumps(manifest))

@@ -5,12 +5,14 @@ from __future__ import annotations
 
 from datagen.config import Config, register_section
 from datagen.engine.contract import TableOutcome, TableStage, register_stage
+from datagen.models.registry import with_backend_sections
 from datagen.store import Workspace
 from datagen.vlm.config import VlmScoreConfig
 from datagen.vlm.scoring import run_vlm_score
 from schemas import CandidateScoreRow
 
-register_section("vlm_score", VlmScoreConfig)
+# [vlm_score.geometric] (the geometric scorer's model file) is a sub-section, like the other stages' backends.
+register_section("vlm_score", with_backend_sections(VlmScoreConfig, "vlm_score"))
 
 
 @register_stage

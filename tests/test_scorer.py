@@ -251,3 +251,56 @@ def test_sft_is_deterministic_and_seeded(ws, sft, tmp_path):
     assert again["by_total"] == manifest["by_total"]
     make_sft(ws, tmp_path / "c", per_object=3, seed=2, prompt=PROMPT)
     assert (tmp_path / "c" / "train.jsonl").read_bytes() != (out / "train.jsonl").read_bytes()
+
+
+# -- the automatic branch with the geometric scorer -----------------------------------------------
+def test_auto_scorer_without_a_vlm_is_geometric_through_vlm_select(ws):
+    """No VLM configured: vlm_score scores with scorer.geometric, vlm_select writes method geometric,
+    annotation_status and selected carry it (ranked above policy)."""
+    runs = {r["stage"]: r["message"] for r in ws.query("SELECT stage, message FROM stage_runs").to_pylist()}
+    assert not (runs.get("vlm_score") or "").startswith("skipped")
+    cs = ws.query("SELECT * FROM candidate_scores ORDER BY candidate_id").to_pylist()
+    ids = scored_candidates(ws)
+    assert cs and {r["scorer"] for r in cs} == {"geometric"}
+    assert set(ids) <= {r["candidate_id"] for r in cs}  # plus small objects' candidates, for small_upgrade
+    lib = {r["candidate_id"]: r for r in score_candidates(ws, ids)}
+    for r in cs:
+        if r["candidate_id"] in lib:
+            assert {c: r[c] for c in (*CRITERIA, "total", "model")} == {c: lib[r["candidate_id"]][c]
+                                                                      for c in (*CRITERIA, "total", "model")}
+    best = {}
+    for r in cs:
+        if r["candidate_id"] in lib:
+            best[r["annotation_id"]] = max(best.get(r["annotation_id"], -1), r["total"])
+    sel = ws.query("SELECT * FROM selections_vlm").to_pylist()
+    assert sel and {r["method"] for r in sel} == {"geometric"}
+    total_of = {r["candidate_id"]: r["total"] for r in cs}
+    for r in sel:
+        if r["candidate_id"] is None:
+            assert r["reasons"] == ["vlm_below_threshold"] and best[r["annotation_id"]] <= 10
+        else:
+            assert total_of[r["candidate_id"]] == best[r["annotation_id"]] == 11
+    st = {r["annotation_id"]: r for r in ws.query("SELECT * FROM annotation_status").to_pylist()}
+    chosen = [r for r in sel if r["candidate_id"] is not None]
+    assert chosen
+    for r in chosen:
+        s = st[r["annotation_id"]]
+        if s["selection_method"] == "geometric":
+            assert s["selected_candidate_id"] == r["candidate_id"] and s["score_total"] == 11
+    assert all(st[r["annotation_id"]]["selection_method"] == "geometric" for r in chosen)
+    below = [r for r in sel if r["candidate_id"] is None]
+    assert all(st[r["annotation_id"]]["ignore3D"] == 1 for r in below)
+
+
+def test_make_sft_cli_uses_the_vlm_score_prompt(ws, tmp_path):
+    from datagen.prompts import load
+
+    text, version = load("vlm_score")
+    r = runner.invoke(app, ["vlm", "make-sft", "-w", str(ws.root), "--out", str(tmp_path / "s"), "--per-object", "1",
+                            "--json"])
+    assert r.exit_code == 0, r.output
+    m = json.loads(r.output)
+    assert m["prompt_version"] == version and m["records"] == m["objects"]
+    rec = json.loads((tmp_path / "s" / "train.jsonl").read_text().splitlines()[0])
+    assert rec["messages"][0]["content"][1]["text"] == text.replace("{category}", rec["category_shown"])
+    assert (tmp_path / "s" / rec["images"][0]).exists()

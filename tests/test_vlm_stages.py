@@ -295,7 +295,9 @@ def test_without_a_vlm_the_stages_are_recorded_as_skipped(workspaces, tmp_path):
 
     shutil.copytree(workspaces["masks"].root, tmp_path / "ws")
     ws = Workspace.open(tmp_path / "ws")
-    rep = run_stages(ws, VLM_STAGES, force=VLM_STAGES)
+    # Without a VLM, scorer = auto falls back to the geometric scorer (tests/test_scorer.py); without
+    # its model file either, every VLM stage is skipped.
+    rep = run_stages(ws, VLM_STAGES, ["vlm_score.geometric.model='no-such-model.json'"], force=VLM_STAGES)
     assert rep.ok
     for s in rep.stages:
         assert s.summary["skipped"].startswith("skipped: no VLM configured"), s.stage

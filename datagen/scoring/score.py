@@ -83,8 +83,9 @@ def evaluate_scorer(workspaces: list[Workspace], model: GeometricModel | None = 
 
     - ``auc_iou50``: ROC AUC of the total for "3D IoU >= 0.5" (and of the expected total);
     - ``spearman``: Spearman's rho between total and IoU;
-    - ``selection``: per annotation the highest total (ties: expected total), kept when > ``threshold``
-      (``vlm_select``): the share of annotations selected and the median IoU of the kept boxes, beside
+    - ``selection``: per annotation the highest total (ties: generator priority, then loss, as
+      ``vlm_select``), kept when > ``threshold``: the share of annotations selected and the median IoU
+      of the kept boxes, beside
       the policy selection (the ``select`` stage's query) over the same annotations;
     - ``rejection_by_bin``: share with IoU < 0.25 per total bin (<7, 7, 8, 9, 10, 11) and counts.
     """
@@ -104,8 +105,13 @@ def evaluate_scorer(workspaces: list[Workspace], model: GeometricModel | None = 
     pred = model.predict(feats, data.generators[keep])
     iou, ann = data.iou[keep], data.annotation_id[keep]
     total, exp_total = pred["total"], pred["expected_total"]
+    # vlm_select's order: the highest total, then select.generator_priority, then the lowest loss.
+    priority = list(workspaces[0].config()["select"].generator_priority)
+    gens = data.generators[keep]
+    prio = np.array([priority.index(g) if g in priority else len(priority) for g in gens])
     by_ann: dict[str, int] = {}
-    for k in np.lexsort((-exp_total, -total, ann)):  # best first within each annotation
+    for k in np.lexsort((data.candidate_id[keep].astype(str), feats["log_loss"], gens.astype(str), prio, -total,
+                         ann.astype(str))):
         by_ann.setdefault(str(ann[k]), int(k))
     n_ann = len(set(policy) | set(by_ann))
     chosen = [k for k in by_ann.values() if total[k] > threshold]

@@ -43,7 +43,6 @@ import numpy as np
 
 from datagen.geometry.boxes import canonicalize, rot_y
 from datagen.geometry.camera import scale_intrinsics
-from datagen.render.overlay import View, crop_view, draw_boxes
 from datagen.render.show import load_image
 from datagen.render.style import LETTER_RGB, encode_png
 from datagen.scoring.labels import BINS, CRITERIA, GRADED, TOTAL_MAX, box_errors, error_for_label, label_of
@@ -117,14 +116,15 @@ def measured_labels(box: Perturbed, gc: np.ndarray, gd: np.ndarray, gR: np.ndarr
 
 
 def candidate_crop(rgb: np.ndarray, K_orig: np.ndarray, box_xyxy: np.ndarray, center: np.ndarray, dims: np.ndarray,
-                   R: np.ndarray, out_side: int = CROP_SIDE) -> tuple[np.ndarray, View]:
-    """The scoring crop: the region around the 2D box (render module's :func:`crop_view`), the 2D box in
-    yellow and the candidate's wireframe in :data:`WIRE_RGB`. rgb (H, W, 3) uint8 original image; K_orig
-    (3, 3) for it; box_xyxy (4,) px of the original; the box in the camera frame (m). -> (image, view)."""
-    view = crop_view(rgb, K_orig, box_xyxy, out_side=out_side)
-    img = draw_boxes(view.image, view.K, center[None], dims[None], R[None], np.array([WIRE_RGB]),
-                     target_xyxy=view.map_xyxy(np.asarray(box_xyxy, np.float64))[None])
-    return img, view
+                   R: np.ndarray, margin: float = 0.3, out_side: int = CROP_SIDE) -> np.ndarray:
+    """The scoring crop, exactly as the ``vlm_score`` stage renders it for the VLM
+    (:func:`datagen.vlm.crops.wireframe_crop`: the render module's crop around the 2D box with
+    ``margin``, the 2D box in yellow, the candidate's wireframe in :data:`WIRE_RGB`). rgb (H, W, 3)
+    uint8 original image; K_orig (3, 3) for it; box_xyxy (4,) px of the original; the box in the
+    camera frame (m). -> (h, w, 3) uint8, longer side ``out_side``."""
+    from datagen.vlm.crops import wireframe_crop
+
+    return wireframe_crop(rgb, K_orig, box_xyxy, center, dims, R, margin, out_side)
 
 
 def _other_category(cat: str, names: list[str], rng: np.random.Generator) -> str | None:
@@ -136,18 +136,17 @@ def make_sft(ws: Workspace, out: Path | str, per_object: int = 6, seed: int = 0,
              prompt: tuple[str, str] | None = None) -> dict[str, Any]:
     """Write the fine-tuning set to ``out`` (see the module docstring); returns the manifest.
 
-    ``prompt`` (text, version): the scoring prompt; default the ``vlm_score`` stage's
-    (``datagen.prompts.load("vlm_score")``). A ``{category}`` in it is replaced by the name shown."""
+    ``prompt`` (text, version): the scoring prompt; default the ``vlm_score`` stage's (its
+    ``[vlm_score] prompt`` file, :func:`datagen.prompts.load`). ``{category}`` in it is replaced by the
+    name shown, as the stage does. Crops use the workspace's ``[vlm_score] margin`` and ``out_side``."""
     if per_object < 1:
         raise ValueError(f"--per-object must be >= 1, got {per_object}")
     if prompt is None:
-        try:
-            from datagen.prompts import load as load_prompt
-        except ImportError as e:
-            raise NotImplementedError("not implemented: the vlm_score prompt (datagen/prompts/vlm_score.v1.txt, "
-                                      "branch vlm) is not in this build; pass prompt=(text, version)") from e
-        prompt = load_prompt("vlm_score")
+        from datagen.prompts import load as load_prompt
+
+        prompt = load_prompt(ws.config()["vlm_score"].prompt)
     prompt_text, prompt_version = prompt
+    crop_cfg = ws.config()["vlm_score"]  # the crop the scorer will see: the workspace's margin and size
     objs = ws.query(OBJECTS_SQL).to_pylist()
     if not objs:
         raise ValueError(f"{ws.root}: no objects with a ground-truth 3D box and a geometry row "
@@ -183,7 +182,8 @@ def make_sft(ws: Workspace, out: Path | str, per_object: int = 6, seed: int = 0,
                 redrawn += 1
             labels = {"category": want["category"], **got}
             idx = len(records)
-            crop, _ = candidate_crop(rgb, K, np.asarray(o["bbox_xyxy"], np.float64), box.center, box.dims, box.R)
+            crop = candidate_crop(rgb, K, np.asarray(o["bbox_xyxy"], np.float64), box.center, box.dims, box.R,
+                                  crop_cfg.margin, crop_cfg.out_side)
             rel = f"images/{idx:06d}.png"
             tmp = out / (rel + ".tmp")
             tmp.write_bytes(encode_png(crop))
@@ -211,6 +211,7 @@ def make_sft(ws: Workspace, out: Path | str, per_object: int = 6, seed: int = 0,
         "by_label": {c: {str(v): int(n) for v, n in sorted(Counter(r["labels"][c] for r in records).items())}
                      for c in CRITERIA},
         "bins": {k: list(v) for k, v in BINS.items()}, "wire_rgb": list(WIRE_RGB),
+        "crop": {"margin": crop_cfg.margin, "out_side": crop_cfg.out_side},
     }
     tmp = out / "manifest.json.tmp"
     tmp.write_text(json.dumps(manifest, indent=1, sort_keys=True) + "\n")
