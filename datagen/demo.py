@@ -69,6 +69,7 @@ def run_demo(directory: Path, scenes: int = 8, seed: int = 0, workers: int | Non
                                      no_masks=no_masks, overrides=DEMO_OVERRIDES, workers=workers, progress=True)
         results.append(VariantResult(name, ws, report, evaluate_candidates(ws)))
     print_summary(results, console)
+    print_automatic_branch(results, console)
     scores = score_selected_boxes(results[0].ws, directory / "export")
     console.print("selected boxes of the masks workspace scored against the synthetic ground truth "
                   f"(datagen eval predictions): AP3D {scores['AP3D']:.1f}  AP_dist {scores['AP_dist']:.1f}  "
@@ -86,6 +87,49 @@ def score_selected_boxes(ws: Workspace, out: Path) -> dict:
     export_split(ws, "all", out, fmt="gt", depth=False)
     export_split(ws, "all", out, fmt="predictions")
     return evaluate(out / "all_gt.json", out / "all_predictions.json")
+
+
+AUTOMATIC_SQL = """
+SELECT
+  (SELECT count(*) FROM candidate_scores) AS scored,
+  (SELECT string_agg(DISTINCT scorer, ', ') FROM candidate_scores) AS scorer,
+  (SELECT count(*) FROM candidate_scores WHERE total = 11) AS total_11,
+  (SELECT count(*) FROM candidate_scores WHERE total = 10) AS total_10,
+  (SELECT count(*) FROM candidate_scores WHERE total < 10) AS total_below_10,
+  (SELECT count(*) FROM selections_vlm) AS vlm_select_rows,
+  (SELECT count(candidate_id) FROM selections_vlm) AS vlm_selected,
+  (SELECT count(*) FROM selections_vlm WHERE candidate_id IS NULL) AS below_threshold,
+  (SELECT count(*) FROM selections_small_upgrade) AS small_upgrades,
+  (SELECT count(*) FROM annotation_status WHERE selection_method IN ('vlm', 'geometric')
+                                              AND selected_candidate_id IS NOT NULL) AS exported_by_scorer,
+  (SELECT count(*) FROM annotation_status WHERE selection_method = 'policy'
+                                              AND selected_candidate_id IS NOT NULL) AS exported_by_policy,
+  (SELECT count(*) FROM annotation_status WHERE ignore3D = 0) AS valid3d,
+  (SELECT count(*) FROM annotation_status) AS annotations
+"""
+
+
+def automatic_branch_counts(ws: Workspace) -> dict:
+    """What the automatic branch did in ``ws``: candidates scored (by which scorer, totals), the
+    ``vlm_select`` rows (selected / below the threshold), small-object upgrades, and how many
+    annotations export a box chosen by the scorer or by the policy fallback."""
+    return ws.query(AUTOMATIC_SQL).to_pylist()[0]
+
+
+def print_automatic_branch(results: list[VariantResult], console: Console) -> None:
+    t = Table(title="automatic branch (vlm_score -> vlm_select -> small_upgrade; scorer = auto: geometric "
+              "without a VLM)")
+    cols = ("workspace", "scorer", "scored", "total 11 / 10 / <10", "selected (total > 10)", "below threshold",
+            "small upgrades", "valid3D: scorer / policy / all")
+    for col in cols:
+        t.add_column(col, justify="left" if col in ("workspace", "scorer") else "right")
+    for r in results:
+        c = automatic_branch_counts(r.ws)
+        t.add_row(r.name, c["scorer"] or "(skipped)", str(c["scored"]),
+                  f"{c['total_11']} / {c['total_10']} / {c['total_below_10']}",
+                  f"{c['vlm_selected']} of {c['vlm_select_rows']}", str(c["below_threshold"]), str(c["small_upgrades"]),
+                  f"{c['exported_by_scorer']} / {c['exported_by_policy']} / {c['valid3d']} of {c['annotations']}")
+    console.print(t)
 
 
 def print_summary(results: list[VariantResult], console: Console) -> None:

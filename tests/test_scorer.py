@@ -304,3 +304,63 @@ def test_make_sft_cli_uses_the_vlm_score_prompt(ws, tmp_path):
     rec = json.loads((tmp_path / "s" / "train.jsonl").read_text().splitlines()[0])
     assert rec["messages"][0]["content"][1]["text"] == text.replace("{category}", rec["category_shown"])
     assert (tmp_path / "s" / rec["images"][0]).exists()
+
+
+def test_demo_prints_the_automatic_branch_counts_with_the_geometric_scorer(ws):
+    """The demo's automatic-branch table (``datagen demo`` prints it per workspace) reports the
+    geometric scorer and counts that agree with the tables it summarises."""
+    from rich.console import Console
+
+    from datagen.demo import VariantResult, automatic_branch_counts, print_automatic_branch
+
+    c = automatic_branch_counts(ws)
+    assert c["scorer"] == "geometric"
+    assert c["scored"] == ws.query("SELECT count(*) AS n FROM candidate_scores")["n"][0].as_py() > 0
+    assert c["total_11"] + c["total_10"] + c["total_below_10"] == c["scored"]
+    assert c["vlm_selected"] + c["below_threshold"] == c["vlm_select_rows"] > 0
+    assert c["vlm_selected"] > 0 and c["below_threshold"] > 0
+    # Every kept geometric selection exports its box (it outranks the policy's), and the rest fall back.
+    assert c["exported_by_scorer"] == c["vlm_selected"] + c["small_upgrades"]
+    assert c["exported_by_scorer"] + c["exported_by_policy"] <= c["valid3d"] <= c["annotations"]
+    console = Console(record=True, width=250)
+    print_automatic_branch([VariantResult("masks", ws, None, {})], console)
+    text = console.export_text()
+    assert "automatic branch" in text and "geometric" in text and "(skipped)" not in text
+    line = next(x for x in text.splitlines() if "masks" in x)
+    for want in (f"{c['total_11']} / {c['total_10']} / {c['total_below_10']}",
+                 f"{c['vlm_selected']} of {c['vlm_select_rows']}",
+                 f"{c['exported_by_scorer']} / {c['exported_by_policy']} / {c['valid3d']} of {c['annotations']}"):
+        assert want in line, (want, line)
+
+
+def test_selected_ranks_geometric_below_vlm_and_above_policy(ws, tmp_path):
+    """``selected``: a geometric selection beats the policy's (kept or below the threshold), and a VLM
+    selection of the same annotation beats the geometric one."""
+    import shutil
+
+    from datagen.store import Workspace
+    from schemas import SelectionVlmRow, rows_to_table
+
+    shutil.copytree(ws.root, tmp_path / "ws")
+    w = Workspace.open(tmp_path / "ws")
+    rows = w.query("""
+        SELECT v.annotation_id, v.candidate_id AS geo, p.candidate_id AS pol,
+               (SELECT min(candidate_id) FROM candidate_scores s
+                 WHERE s.annotation_id = v.annotation_id AND s.candidate_id IS DISTINCT FROM v.candidate_id) AS other
+        FROM selections_vlm v JOIN selections_policy p USING (annotation_id)
+        WHERE v.method = 'geometric' AND p.candidate_id IS NOT NULL ORDER BY v.annotation_id""").to_pylist()
+    kept = next(r for r in rows if r["geo"] is not None and r["other"] is not None)
+    below = next(r for r in rows if r["geo"] is None)
+
+    def sel(a):
+        return w.query(f"SELECT method, candidate_id FROM selected WHERE annotation_id = '{a}'").to_pylist()
+
+    assert sel(kept["annotation_id"]) == [{"method": "geometric", "candidate_id": kept["geo"]}]
+    assert sel(below["annotation_id"]) == [{"method": "geometric", "candidate_id": None}]  # not the policy's box
+    # A VLM's selection of the same annotation (another candidate) outranks the geometric scorer's.
+    w.write_part("selections_vlm", "crafted-vlm.parquet", rows_to_table(SelectionVlmRow, [SelectionVlmRow(
+        annotation_id=kept["annotation_id"], candidate_id=kept["other"], method="vlm")]))
+    assert sel(kept["annotation_id"]) == [{"method": "vlm", "candidate_id": kept["other"]}]
+    st = w.query(f"SELECT selection_method, selected_candidate_id FROM annotation_status "
+                 f"WHERE annotation_id = '{kept['annotation_id']}'").to_pylist()
+    assert st == [{"selection_method": "vlm", "selected_candidate_id": kept["other"]}]
