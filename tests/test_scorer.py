@@ -82,7 +82,7 @@ def test_bad_model_file_is_named(tmp_path):
 
 
 def test_shipped_model_ranks_held_out_candidates(ws):
-    """On scenes the model never saw, a higher total means a better box (here AUC 0.70, rho 0.41 on
+    """On scenes the model never saw, a higher total means a better box (here AUC 0.70, rho 0.53 on
     46 candidates; docs/scorer.md has the figures on three held-out seeds)."""
     rep = evaluate_scorer([ws])
     assert rep["n_candidates"] > 40
