@@ -183,9 +183,13 @@ def test_export_carries_provenance_and_training_filters_on_it(built, tmp_path):
     assert r.exit_code == 0, r.output
     anns = json.loads((tmp_path / "e" / "all.json").read_text())["annotations"]
     methods = Counter(a["selection_method"] for a in anns)
-    assert methods["human"] == len(sel) and methods["policy"] > 0
+    # Without a VLM the geometric scorer runs (scorer = auto): its selections keep a total > 10, or 10 for
+    # a small-object upgrade.
+    assert methods["human"] == len(sel) and methods["geometric"] > 0
     for a in anns:
-        assert a["score_total"] == -1  # no scorer ran in this workspace
+        assert -1 <= a["score_total"] <= 11
+        if a["selection_method"] == "geometric":
+            assert a["score_total"] >= 10
         s = sel.get(a["datagen_id"])
         if s is None:
             assert a["human_quality"] is None
@@ -198,7 +202,7 @@ def test_export_carries_provenance_and_training_filters_on_it(built, tmp_path):
     assert r.exit_code == 0, r.output
     t = pq.read_table(tmp_path / "p" / "all" / "annotations.parquet")
     assert Counter(t["selection_method"].to_pylist()) == methods
-    assert t["score_total"].to_pylist() == [-1] * len(anns)
+    assert t["score_total"].to_pylist() == [a["score_total"] for a in anns]
     # human_pool images are train images (train_human once judged), never val/test
     pool = {r["image_id"] for r in read_rows(ws, "splits") if r["split"] == "human_pool"}
     assert pool
