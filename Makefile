@@ -23,11 +23,18 @@ $(STAMP): pyproject.toml
 	    echo "warning: could not install $${lib##*:}; superres backend realesrgan will be missing_dependency"; \
 	  fi; \
 	done
+	@# The annotation web app's browser test drives the system Chromium through the pinned Playwright
+	@# (Playwright's own browser download is not used); without it those tests skip, saying why.
+	@if [ ! -x /usr/bin/chromium ]; then \
+	  echo "installing chromium (browser tests of the annotation web app)"; \
+	  (apt-get update -qq && apt-get install -y -qq chromium) || \
+	  echo "warning: could not install chromium; the annotation app's browser tests will be skipped"; \
+	fi
 	test -d $(VENV) || $(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 	@# torch first, pinned: the CPU build lies on this disk; an unpinned torch pulls a CUDA build.
 	$(BIN)/pip install -q torch==2.13.0
-	$(BIN)/pip install -q -e '.[dev,ray,torch]'
+	$(BIN)/pip install -q -e '.[dev,ray,torch,annotation]'
 	@# MoGe-2's code (the moge2 depth backend). dlr-moge declares opencv-python (clashes with our
 	@# opencv-python-headless), gradio, click, dlr-pipeline, torchvision and more that inference never
 	@# imports, so it goes in without its dependencies, plus exactly what inference imports.

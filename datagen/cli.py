@@ -1023,6 +1023,35 @@ def demo(
     raise typer.Exit(code)
 
 
+@app.command(name="serve-annotation")
+def serve_annotation(
+    workspace: WorkspaceOpt = None,
+    tasks: Annotated[Path, typer.Option("--tasks", help="tasks DIR that `datagen tasks build` wrote")] = ...,
+    host: Annotated[str, typer.Option("--host", help="address to listen on")] = "127.0.0.1",
+    port: Annotated[int, typer.Option("--port", min=1, max=65535, help="port to listen on")] = 8080,
+    set_: SetOpt = None,
+) -> None:
+    """Serve the annotators' web app for a tasks DIR; judgements go to the workspace's `judgements` table.
+
+    Annotators open /start?PROLIFIC_PID=... (names in [annotation]); /admin needs annotation.admin_token.
+    It writes only its own tables (assignments, judgements), so it takes no workspace lock.
+
+    Example: datagen serve-annotation -w ws --tasks ws-tasks --host 0.0.0.0 --port 8080
+    """
+    from datagen.plugins import load_app
+
+    ws = _open(workspace)
+    _config(ws, set_)
+    try:
+        serve = load_app("annotation")
+    except (PluginError, ImportError) as e:
+        _fail(f"{e}; the web app needs the extra `annotation`: pip install -e '.[annotation]'")
+    try:
+        serve(ws.root, tasks, host=host, port=port, overrides=set_)
+    except (ValueError, WorkspaceError) as e:  # a tasks DIR the app cannot serve, names the file
+        _fail(str(e))
+
+
 def main() -> None:  # pragma: no cover
     import duckdb
     import pyarrow as pa

@@ -130,6 +130,15 @@ ModuleName = Annotated[str, AfterValidator(_module_name)]
 EnvVarName = Annotated[str, AfterValidator(_env_name)]
 
 
+def _query_param(value: str) -> str:
+    if not re.fullmatch(r"[A-Za-z][A-Za-z0-9_]{0,63}", value):
+        raise ValueError("expected a URL query parameter name (letters, digits, _; at most 64)")
+    return value
+
+
+QueryParamName = Annotated[str, AfterValidator(_query_param)]
+
+
 # -- the engine's own sections -----------------------------------------------------------------------
 class WorkspaceConfig(Section):
     seed: int = Field(0, description="seed of every random choice; each row's generator is seeded from (seed, row id)")
@@ -168,8 +177,43 @@ class IngestConfig(Section):
     )
 
 
+class AnnotationConfig(Section):
+    """The annotators' web app (`datagen serve-annotation`): start URL, completion, admin pages, expiry."""
+
+    participant_param: QueryParamName = Field(
+        "PROLIFIC_PID", description="query parameter of /start that carries the annotator id (Prolific: PROLIFIC_PID)"
+    )
+    study_param: QueryParamName = Field("STUDY_ID", description="query parameter of /start with the study id (kept "
+                                        "for the record, optional)")
+    session_param: QueryParamName = Field("SESSION_ID", description="query parameter of /start with the session id "
+                                          "(kept for the record, optional)")
+    completion_code: str = Field(
+        "", max_length=64, pattern=r"^[A-Za-z0-9_-]*$",
+        description="code shown when a batch is completed (Prolific's completion code); empty shows none",
+    )
+    screening_failed_code: str = Field(
+        "", max_length=64, pattern=r"^[A-Za-z0-9_-]*$",
+        description="code shown to an annotator who did not pass screening; empty shows none",
+    )
+    redirect_url: HttpUrlOrEmpty = Field(
+        "", description="where the completion page sends the annotator (e.g. "
+        "https://app.prolific.com/submissions/complete?cc=CODE); empty: no redirect",
+    )
+    admin_token: str = Field(
+        "", pattern=r"^(|\S{16,256})$",
+        description="token of the /admin pages (at least 16 characters; set it through "
+        "DATAGEN__ANNOTATION__ADMIN_TOKEN rather than the file); empty disables the admin pages",
+    )
+    expiry_minutes: int = Field(
+        120, gt=0, le=60 * 24 * 30,
+        description="minutes an assignment stays open; after that it is read-only and its batch returns to the pool",
+    )
+    max_body_bytes: int = Field(4096, ge=256, le=1_048_576, description="largest request body accepted (bytes)")
+
+
 register_section("workspace", WorkspaceConfig)
 register_section("ingest", IngestConfig)
+register_section("annotation", AnnotationConfig)
 
 
 # -- overrides ---------------------------------------------------------------------------------------

@@ -15,6 +15,7 @@ from importlib.metadata import EntryPoint, entry_points
 
 STAGES_GROUP = "datagen.stages"
 BACKENDS_GROUP = "datagen.backends"
+APPS_GROUP = "datagen.apps"
 
 
 def _entry_points(group: str) -> list[EntryPoint]:
@@ -55,3 +56,13 @@ def load_plugins(modules: Iterable[str] = ()) -> None:
     installed_stage_modules()
     for m in modules:
         importlib.import_module(m)
+
+
+def load_app(name: str):
+    """The callable of the ``datagen.apps`` entry point ``name`` (e.g. ``annotation``: the web app's
+    ``serve``); the CLI reaches applications this way, so ``datagen`` never imports them."""
+    for ep in _entry_points(APPS_GROUP):
+        if ep.name == name:
+            return ep.load()
+    raise PluginError(f"no application {name!r} is installed (entry point group {APPS_GROUP}); reinstall this "
+                      "package (make setup)")
