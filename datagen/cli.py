@@ -39,6 +39,9 @@ app.add_typer(backends_app, name="backends")
 candidates_app = typer.Typer(help="Candidates computed elsewhere (a model run as its own job): import them.",
                              no_args_is_help=True)
 app.add_typer(candidates_app, name="candidates")
+tasks_app = typer.Typer(help="Annotator tasks (the human branch): build batches and screening, ingest judgements.",
+                        no_args_is_help=True)
+app.add_typer(tasks_app, name="tasks")
 
 # Not cut to 80 columns when piped (datagen.console); tables and --json go to stdout, the rest to stderr.
 console = make_console()
@@ -874,7 +877,9 @@ def export(
 
 @app.command()
 def sample(
-    split: Annotated[list[str], typer.Option("--split", help="val and/or test (repeatable)")] = ["val", "test"],  # noqa: B006
+    split: Annotated[list[str], typer.Option("--split", help="val, test and/or human_pool (repeatable)")] = ["val", "test"],  # noqa: B006,E501
+    force: Annotated[bool, typer.Option("--force", help="redraw a split even though annotator tasks were built "
+                                                        "for it")] = False,
     workspace: WorkspaceOpt = None,
     set_: SetOpt = None,
     executor: ExecutorOpt = None,
@@ -884,25 +889,29 @@ def sample(
     """Three-phase balanced val/test sampling (set cover, balanced fill, patching); prints achieved vs target.
 
     First runs the stages up to select where they are missing or stale (the sample draws from the
-    selection), and says so; the sample is recorded as the `sample` stage's run.
+    selection), and says so; the sample is recorded as the `sample` stage's run. human_pool is the
+    balanced subset for annotators (same sampler, its own source shares). A split with annotator tasks
+    is never redrawn unless --force.
 
-    Example: datagen sample -w ws --split val --split test --set sample.val_images=500
+    Example: datagen sample -w ws --split val --split test --set sample.val_images=500 ;
+    datagen sample -w ws --split human_pool --set sample.human_pool_images=2000
     """
     import time
 
     from datagen.prerequisites import record_table_stage
     from datagen.sampling import sample_splits
+    from datagen.sampling.sample import SPLITS
 
     ws = _open(workspace)
     config = _config(ws, set_)
-    unknown = [s for s in split if not hasattr(config["sample"], f"{s}_images")]
+    unknown = [s for s in split if s not in SPLITS]
     if unknown:
-        _fail(f"unknown split {unknown[0]!r}: sample has budgets for val and test only")
+        _fail(f"unknown split {unknown[0]!r}: sample draws {', '.join(SPLITS)}")
     with _locked(ws, wait):
         _ensure(ws, "sample", ["select"], set_, executor, workers)
         t0 = time.perf_counter()
         try:
-            report = sample_splits(ws, config, splits=tuple(split), progress=True)
+            report = sample_splits(ws, config, splits=tuple(split), progress=True, force=force)
         except (ValueError, ConfigError) as e:
             _fail(str(e))
         record_table_stage(ws, "sample", set_, sum(s.n_images for s in report.splits), time.perf_counter() - t0)
@@ -914,15 +923,32 @@ def sample(
 def stats(
     workspace: WorkspaceOpt = None,
     html_file: Annotated[Path | None, typer.Option("--html", help="also write an HTML report with plots")] = None,
+    validation: Annotated[bool, typer.Option("--validation", help="the pipeline-validation table from the "
+                                                                  "accepted human judgements instead")] = False,
     as_json: JsonOpt = False,
 ) -> None:
-    """The dataset table per split and source, depth histogram, frequency groups, generator and filter figures.
+    """The dataset table per split and source, depth histogram, frequency groups, generator and filter figures;
+    with --validation, per-generator share and human rejection rate, score bins vs rejection (Spearman, AUC,
+    point-biserial r, per-criterion AUC, top-2 coverage) and batch pass rates.
 
-    Example: datagen stats -w ws --html report.html
+    Example: datagen stats -w ws --html report.html ; datagen stats -w ws --validation --html validation.html
     """
     from datagen.stats import compute_stats, write_html
 
     ws = _open(workspace)
+    if validation:
+        from datagen.human.validation import format_validation, validation_stats, write_validation_html
+
+        v = validation_stats(ws)
+        if as_json:
+            print(json.dumps(v, default=str))
+        else:
+            for line in format_validation(v):
+                console.print(line, markup=False, highlight=False)
+        if html_file:
+            write_validation_html(v, html_file)
+            err_console.print(f"wrote {html_file}", markup=False, highlight=False)
+        return
     st = compute_stats(ws)
     if as_json:
         print(json.dumps({k: v for k, v in st.items() if k != "depths_m"}, default=str))
@@ -935,6 +961,115 @@ def stats(
     if html_file:
         write_html(st, html_file, ws=ws)
         console.print(f"wrote {html_file}")
+
+
+# -- human branch: tasks ---------------------------------------------------------------------------
+def _splits_arg(value: str) -> list[str]:
+    return [s.strip() for s in value.split(",") if s.strip()]
+
+
+@tasks_app.command("build")
+def tasks_build(
+    out: Annotated[Path, typer.Option("--out", help="the tasks DIR (what the web app serves)")],
+    images_from: Annotated[str, typer.Option("--images-from", help="splits, comma-separated: val,test or "
+                                                                   "human_pool")] = "val,test",
+    batch_size: Annotated[int | None, typer.Option("--batch-size", help="regular tasks per batch (default "
+                                                                        "tasks.batch_size, 50)")] = None,
+    gold: Annotated[int | None, typer.Option("--gold", help="gold tasks per batch (default tasks.gold, 5)")] = None,
+    seed: Annotated[int | None, typer.Option("--seed", help="seed of letters, batching, gold (default tasks.seed)")]
+    = None,
+    workspace: WorkspaceOpt = None,
+    set_: SetOpt = None,
+    executor: ExecutorOpt = None,
+    workers: WorkersOpt = None,
+    as_json: JsonOpt = False,
+    wait: WaitOpt = False,
+) -> None:
+    """Write annotator batches for the annotations of the given splits: PNGs and one manifest per batch into
+    DIR (no gold flag, generator or answer), the answer side into the workspace's tasks / task_batches.
+
+    First runs the stages it reads (through cap, select and sample) where they are missing or stale.
+    An annotation that already has a task gets no second one.
+
+    Example: datagen tasks build -w ws --out tasks/ --images-from val,test --batch-size 50 --gold 5
+    """
+    from datagen.human.build import TaskBuildError, build_tasks
+
+    ws = _open(workspace)
+    config = _config(ws, set_)
+    with _locked(ws, wait):
+        _ensure(ws, "tasks build", ["cap", "select", "sample"], set_, executor, workers)
+        try:
+            rep = build_tasks(ws, out, _splits_arg(images_from), config, batch_size=batch_size, gold=gold,
+                              seed=seed)
+        except TaskBuildError as e:
+            _fail(str(e))
+    if as_json:
+        print(json.dumps({"out": str(rep.out), "batches": rep.batches, "tasks": rep.n_regular, "gold": rep.n_gold,
+                          "skipped_existing": rep.skipped_existing, "files": rep.files}))
+    else:
+        for line in rep.lines():
+            console.print(line, markup=False, highlight=False)
+
+
+@tasks_app.command("build-screening")
+def tasks_build_screening(
+    out: Annotated[Path, typer.Option("--out", help="the tasks DIR (the same one `tasks build` writes)")],
+    from_: Annotated[list[Path] | None, typer.Option("--from", help="workspaces with ground truth to take the "
+                                                                    "tasks from (repeatable; default this one)")]
+    = None,
+    batches: Annotated[int, typer.Option("--batches", help="screening batches to write")] = 1,
+    seed: Annotated[int | None, typer.Option("--seed", help="default tasks.seed")] = None,
+    workspace: WorkspaceOpt = None,
+    set_: SetOpt = None,
+    as_json: JsonOpt = False,
+    wait: WaitOpt = False,
+) -> None:
+    """Write screening batches (3 known-bad + 7 known-best tasks each) from workspaces with ground truth.
+
+    Example: datagen tasks build-screening -w ws --out tasks/ --from gt_ws --batches 2
+    """
+    from datagen.human.build import TaskBuildError, build_screening
+
+    ws = _open(workspace)
+    config = _config(ws, set_)
+    with _locked(ws, wait):
+        try:
+            rep = build_screening(ws, out, from_ or [], config, n_batches=batches, seed=seed)
+        except (TaskBuildError, WorkspaceError) as e:
+            _fail(str(e))
+    if as_json:
+        print(json.dumps({"out": str(rep.out), "batches": rep.batches, "known_bad": rep.n_bad,
+                          "known_best": rep.n_best}))
+    else:
+        for line in rep.lines():
+            console.print(line, markup=False, highlight=False)
+
+
+@tasks_app.command("ingest")
+def tasks_ingest(
+    files: Annotated[list[Path] | None, typer.Argument(help="JSONL judgement files (a study run in another "
+                                                            "tool); none: the web app's judgements only")] = None,
+    workspace: WorkspaceOpt = None,
+    set_: SetOpt = None,
+    wait: WaitOpt = False,
+) -> None:
+    """Ingest judgements: apply the gold rule (>= 2 of 5 gold failures discards a batch) and the screening
+    rule, turn accepted judgements into human selections (stage tasks_ingest, recorded; select, sample and
+    export downstream go stale).
+
+    Example: datagen tasks ingest -w ws study/judgements.jsonl
+    """
+    from datagen.human.ingest import read_judgement_files
+
+    ws = _open(workspace)
+    config = _config(ws, set_)
+    with _locked(ws, wait):
+        if files:
+            rep = read_judgement_files(ws, files, config["tasks"].gold_fail_limit)
+            for line in rep.lines():
+                err_console.print(line, markup=False, highlight=False)
+        _run(ws, ["tasks_ingest"], set_, ["tasks_ingest"], None, None, None, progress=False)
 
 
 # -- rendering ------------------------------------------------------------------------------------
