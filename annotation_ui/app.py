@@ -29,6 +29,7 @@ from contextlib import asynccontextmanager
 from pathlib import Path
 from urllib.parse import parse_qs
 
+import orjson
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, RedirectResponse, Response
@@ -36,9 +37,9 @@ from fastapi.staticfiles import StaticFiles
 from jinja2 import Environment, FileSystemLoader, select_autoescape
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from annotation_ui import rules
-from annotation_ui.study import QUALITIES, Clock, ReadOnly, Study, utcnow
+from annotation_ui.study import QUALITIES, Clock, ReadOnly, Study
 from annotation_ui.tasks_dir import IMAGE_NAME, load_tasks_dir
+from datagen.human import answer_problem, now_utc
 from datagen.store import Workspace
 
 HERE = Path(__file__).parent
@@ -112,8 +113,36 @@ async def _send_413(send) -> None:
     await send({"type": "http.response.body", "body": body})
 
 
+class SecurityHeaders:
+    """Pure ASGI middleware (cheaper than an ``@app.middleware`` function): the same headers on every
+    response — the content security policy, no referrer (the token is in the URL), no framing, no
+    sniffing — and ``Cache-Control: no-store`` on everything but images and static files."""
+
+    FIXED = [(b"content-security-policy", CSP.encode()), (b"x-content-type-options", b"nosniff"),
+             (b"referrer-policy", b"no-referrer"), (b"x-frame-options", b"DENY")]
+
+    def __init__(self, app):
+        self.app = app
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        cacheable = scope["path"].startswith(("/img/", "/static/"))
+
+        async def send_with_headers(message):
+            if message["type"] == "http.response.start":
+                headers = [h for h in message.get("headers", []) if h[0].lower() != b"cache-control" or cacheable]
+                headers += self.FIXED
+                if not cacheable:
+                    headers.append((b"cache-control", b"no-store"))
+                message = {**message, "headers": headers}
+            await send(message)
+
+        await self.app(scope, receive, send_with_headers)
+
+
 def create_app(workspace: Path | str, tasks_dir: Path | str, overrides: list[str] | None = None,
-               clock: Clock = utcnow) -> FastAPI:
+               clock: Clock = now_utc) -> FastAPI:
     """The app for one workspace and tasks DIR. Both are read here, so a bad DIR fails before serving."""
     ws = Workspace.open(workspace)
     config = ws.config(overrides)
@@ -132,19 +161,8 @@ def create_app(workspace: Path | str, tasks_dir: Path | str, overrides: list[str
     app = FastAPI(lifespan=lifespan, docs_url=None, redoc_url=None, openapi_url=None)
     app.state.study = study
     app.add_middleware(BodyLimit, limit=cfg.max_body_bytes)
+    app.add_middleware(SecurityHeaders)
     app.mount("/static", StaticFiles(directory=HERE / "static"), name="static")
-
-    @app.middleware("http")
-    async def headers(request: Request, call_next):
-        response = await call_next(request)
-        h = response.headers
-        h["Content-Security-Policy"] = CSP
-        h["X-Content-Type-Options"] = "nosniff"
-        h["Referrer-Policy"] = "no-referrer"  # the token is in the URL
-        h["X-Frame-Options"] = "DENY"
-        if not request.url.path.startswith(("/img/", "/static/")):
-            h["Cache-Control"] = "no-store"
-        return response
 
     @app.exception_handler(StarletteHTTPException)
     async def http_error(request: Request, exc: StarletteHTTPException):
@@ -170,7 +188,8 @@ def create_app(workspace: Path | str, tasks_dir: Path | str, overrides: list[str
         if annotator is None or not ANNOTATOR_ID.match(annotator):
             return _page("message.html", 400, title="Missing participant id",
                          message=f"This link needs a valid {cfg.participant_param} parameter.")
-        outcome = await study.start(annotator)
+        external = {k: q[k][:256] for k in (cfg.study_param, cfg.session_param) if k in q}
+        outcome = await study.start(annotator, external)
         if outcome.token is None:
             response = _page("message.html", 200, title="Thank you", message=outcome.message)
         else:
@@ -184,12 +203,11 @@ def create_app(workspace: Path | str, tasks_dir: Path | str, overrides: list[str
         a = assignment_of(request, token)
         if a is None:
             return _not_found(request)
-        if a.completed:
+        if study.completed(a):
             return RedirectResponse(f"/a/{token}/done", status_code=302)
         batch = study.batch(a)
         return _page("batch.html", token=token, total=len(batch.tasks), start=study.first_open_index(a),
-                     screening=batch.kind == "screening", read_only=a.read_only(study.clock()),
-                     qualities=QUALITIES)
+                     screening=batch.kind == "screening", read_only=study.read_only(a), qualities=QUALITIES)
 
     @app.get("/api/a/{token}/tasks/{index}")
     async def task(request: Request, token: str, index: str):
@@ -199,18 +217,17 @@ def create_app(workspace: Path | str, tasks_dir: Path | str, overrides: list[str
             return _not_found(request)
         batch = study.batch(a)
         t = batch.tasks[i]
-        given = a.answers.get(t.task_id)
-        return {
-            "index": i, "total": len(batch.tasks), "answered": len(a.answers),
-            "task_id": t.task_id,
+        given = study.answers(a).get(t.task_id)
+        return _json({
+            "index": i, "total": len(batch.tasks), "answered": len(study.answers(a)),
+            "task_id": t.task_id, "category": t.category,
             "overlay": f"/img/{t.overlay}",
-            "candidates": [{"letter": c.letter, "crop": f"/img/{c.crop}", "views": [f"/img/{v}" for v in c.views]}
-                           for c in t.candidates],
+            "candidates": [{"letter": c.letter, "color": c.color, "crop": f"/img/{c.crop}",
+                            "views": [f"/img/{v}" for v in c.views]} for c in t.candidates],
             "letters": list(t.letters),
-            "answer": None if given is None else {"choice": given["choice"], "quality": given["quality"],
-                                                  "judgement_id": given["judgement_id"]},
-            "read_only": a.read_only(study.clock()),
-        }
+            "answer": None if given is None else _answer(given),
+            "read_only": study.read_only(a),
+        })
 
     @app.post("/api/a/{token}/tasks/{index}")
     async def submit(request: Request, token: str, index: str):
@@ -225,33 +242,32 @@ def create_app(workspace: Path | str, tasks_dir: Path | str, overrides: list[str
             body = json.loads(await request.body())
         except (json.JSONDecodeError, UnicodeDecodeError):
             return JSONResponse({"detail": "the body is not JSON"}, status_code=422)
-        problem = _answer_problem(body, t.letters)
+        problem = _answer_problem(body) or answer_problem(study.state.tasks[t.task_id], body["choice"], body["quality"])
         if problem:
             return JSONResponse({"detail": problem}, status_code=422)
         try:
             row, wrote = await study.submit(a, i, body["choice"], body["quality"])
         except ReadOnly as e:
             return JSONResponse({"detail": str(e)}, status_code=409)
-        return {"judgement_id": row["judgement_id"], "choice": row["choice"], "quality": row["quality"],
-                "duplicate": not wrote, "answered": len(a.answers), "total": len(study.batch(a).tasks),
-                "done": a.completed}
+        return _json({**_answer(row), "duplicate": not wrote, "answered": len(study.answers(a)),
+                      "total": len(study.batch(a).tasks), "done": study.completed(a)})
 
     @app.get("/a/{token}/done")
     async def done(request: Request, token: str):
         a = assignment_of(request, token)
         if a is None:
             return _not_found(request)
-        if not a.completed:
-            if a.expired(study.clock()):
+        if not study.completed(a):
+            if study.expired(a):
                 return _page("message.html", 200, title="Expired",
                              message="This assignment has expired. Open your study link again for a new one.")
             return RedirectResponse(f"/a/{token}", status_code=302)
         screening = study.batch(a).kind == "screening"
-        passed = study.screening_passed(a) if screening else None
+        passed = study.verdict(a) == "qualified" if screening else None
         code = cfg.screening_failed_code if passed is False else cfg.completion_code
         return _page("done.html", screening=screening, passed=passed, code=code,
                      redirect_url=cfg.redirect_url if passed is not False else "",
-                     start_url=_start_url(cfg, a.annotator_id) if passed else "")
+                     start_url=_start_url(cfg, study.assignment(a)["annotator_id"]) if passed else "")
 
     @app.get("/img/{name}")
     async def image(request: Request, name: str):
@@ -312,21 +328,33 @@ def create_app(workspace: Path | str, tasks_dir: Path | str, overrides: list[str
     return app
 
 
+def _json(body: dict, status: int = 200) -> Response:
+    return Response(orjson.dumps(body), status_code=status, media_type="application/json")
+
+
 def _index(text: str) -> int | None:
     return int(text) if text.isdigit() and len(text) < 6 else None
 
 
-def _answer_problem(body: object, letters: tuple[str, ...]) -> str | None:
-    """Why an answer is refused (422), or None: exactly ``choice`` (a letter of this task or null) and
-    ``quality`` (a known rating)."""
+def _answer_problem(body: object) -> str | None:
+    """The shape of an answer: exactly ``choice`` and ``quality`` (their values: the library's
+    ``answer_problem``, against the task's letters)."""
     if not isinstance(body, dict) or set(body) != {"choice", "quality"}:
         return "the answer is an object with exactly the keys choice and quality"
-    choice, quality = body["choice"], body["quality"]
-    if choice is not None and (not isinstance(choice, str) or choice not in letters):
-        return f"choice must be one of {', '.join(letters)} or null (none acceptable)"
-    if quality not in QUALITIES:
-        return f"quality must be one of {', '.join(QUALITIES)}"
+    if body["choice"] is not None and not isinstance(body["choice"], str):
+        return "choice is a letter or null (none acceptable)"
+    if not isinstance(body["quality"], str):
+        return f"quality is one of {', '.join(QUALITIES)}"
     return None
+
+
+def _answer(j) -> dict:
+    """The browser's view of a judgement (a row dict or model): its id, choice and quality."""
+    def v(k: str):
+        x = j[k] if isinstance(j, dict) else getattr(j, k)
+        return getattr(x, "value", x)
+
+    return {"judgement_id": v("judgement_id"), "choice": v("choice"), "quality": v("quality")}
 
 
 def _start_url(cfg, annotator_id: str) -> str:
@@ -336,27 +364,33 @@ def _start_url(cfg, annotator_id: str) -> str:
 
 
 def admin_tables(study: Study) -> dict:
-    """Batch progress and annotator pass rates (what /admin shows), from the live state."""
+    """Batch progress and annotator pass rates (what /admin shows), from the live state and the library's
+    reviews (verdicts with the ingestion-time overrides, as ``tasks ingest`` will record them)."""
     now = study.clock()
+    reviews = study.state.final_reviews()
+    verdict = {r.assignment_id: str(r.verdict) for r in reviews}
+    by_batch: dict[str, list[str]] = {}
+    for aid, row in study.state.assignments.items():
+        by_batch.setdefault(row["batch_id"] if isinstance(row, dict) else row.batch_id, []).append(aid)
     batches = []
     for b in study.tasks.batches.values():
-        mine = [a for a in study.assignments.values() if a.batch_id == b.batch_id]
-        done = [a for a in mine if a.completed]
-        discarded = sum(1 for a in done if b.kind == "main"
-                        and rules.batch_discarded(study.truth, b, list(a.answers.values())))
+        mine = [a for a in by_batch.get(b.batch_id, []) if a in study.state.assignments]
+        v = [verdict.get(a) for a in mine]
         batches.append({"batch_id": b.batch_id, "kind": b.kind, "tasks": len(b.tasks),
-                        "open": sum(1 for a in mine if not a.read_only(now)),
-                        "expired": sum(1 for a in mine if a.expired(now)),
-                        "completed": len(done), "discarded": discarded,
-                        "answers": sum(len(a.answers) for a in mine)})
+                        "open": sum(1 for a in mine if not study.read_only(a)),
+                        "expired": sum(1 for a in mine if study.expired(a)),
+                        "completed": sum(1 for a in mine if study.completed(a)),
+                        "accepted": v.count("accepted") + v.count("qualified"),
+                        "discarded": v.count("discarded") + v.count("not_qualified"),
+                        "answers": sum(len(study.answers(a)) for a in mine)})
     annotators = []
-    for annotator, mine in sorted(study.by_annotator.items()):
-        main_done = [a for a in mine if a.completed and study.batch(a).kind == "main"]
-        kept = sum(1 for a in main_done
-                   if not rules.batch_discarded(study.truth, study.batch(a), list(a.answers.values())))
-        annotators.append({"annotator_id": annotator, "screening": study.qualification(annotator),
-                           "main_completed": len(main_done), "main_kept": kept,
-                           "pass_rate": round(kept / len(main_done), 3) if main_done else None,
-                           "answers": sum(len(a.answers) for a in mine)})
+    rates = study.state.pass_rates()
+    for annotator in sorted(study.by_annotator):
+        counts = rates.get(annotator, {})
+        main = counts.get("accepted", 0) + counts.get("discarded", 0)
+        annotators.append({"annotator_id": annotator, "screening": study.state.annotator_status(annotator, reviews),
+                           "main_completed": main, "main_kept": counts.get("accepted", 0),
+                           "pass_rate": round(counts.get("accepted", 0) / main, 3) if main else None,
+                           "answers": sum(len(study.answers(a)) for a in study.by_annotator[annotator])})
     return {"batches": batches, "annotators": annotators,
             "generated_at": now.astimezone(dt.UTC).isoformat(timespec="seconds")}

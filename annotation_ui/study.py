@@ -1,15 +1,23 @@
-"""The live state of an annotation study: batches, assignments and judgements, and their durable writes.
+"""The live state of an annotation study and its durable writes; the rules are the library's.
 
-One process serves a study (uvicorn, one worker); every mutation happens on its event loop, so the state
-needs no lock. What is written goes to the workspace's own tables of the app, ``assignments`` and
-``judgements``, as append-only parts renamed into place (:meth:`Workspace.write_part`): a request is
-answered only after its part is renamed, so an acknowledged answer survives ``kill -9``. Writes are
-group-committed: the requests waiting while one part is written go into the next part together.
+The state is :class:`datagen.human.HumanState` (tasks, batches, the latest row of every assignment, the
+first judgement of every task), read from the workspace at start-up (``read_state``) and kept current
+as rows are written; the screening, gold and reassignment rules are its methods, so the app and
+``datagen tasks ingest`` apply the same ones. One process serves a study (uvicorn, one worker) and
+every mutation happens on its event loop, so nothing needs a lock.
 
-Tokens: an assignment's token is ``HMAC-SHA256(secret, assignment_id)`` (base64url), with a 256-bit
-random secret kept in ``ws/annotation/secret`` (mode 0600). Only its SHA-256 is stored in
-``assignments.token_hash``; the secret lets ``/start`` send a returning annotator back to the same
-assignment after a restart without storing the token itself.
+Writes go to the app's own tables, ``assignments`` and ``judgements``, through the library's
+append-only writers (``append_assignments`` / ``append_judgements``: temp file, fsync, rename, folder
+fsync). A request is answered only after its part is renamed, so an acknowledged answer survives
+``kill -9``. Writes are group-committed: the rows that arrive while one part is being written go into
+the next part together (one part per answer when requests come one at a time).
+
+Tokens: an assignment's token is random (``datagen.human.new_token``, 256 bits); the table holds its
+SHA-256 only. The process remembers the tokens it issued, so ``/start`` sends a returning annotator to
+the same link; after a restart it issues a new token for the open assignment (a new assignments row,
+same id, later ``updated_at``: the latest row's hash is the one that opens it). Requests of an
+assignment must carry the annotator cookie ``/start`` set, ``HMAC-SHA256(secret, annotator_id)`` with a
+256-bit secret kept in ``ws/annotation/secret`` (mode 0600), so another annotator's link answers 404.
 """
 
 from __future__ import annotations
@@ -21,229 +29,248 @@ import hashlib
 import hmac
 import os
 import secrets
-import uuid
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
-import pyarrow as pa
-
-from annotation_ui import rules
-from annotation_ui.tasks_dir import BatchManifest, TasksDir
+from annotation_ui.tasks_dir import BatchManifest, TasksDir, TasksDirError
 from datagen.config import Config
+from datagen.human import (
+    QUALITIES,
+    append_assignments,
+    append_judgements,
+    hash_token,
+    is_open,
+    new_id,
+    new_token,
+    now_utc,
+    read_state,
+)
 from datagen.store import Workspace
-from schemas import rows_to_table
 from schemas.human import AssignmentRow, JudgementRow
 
-QUALITIES = ("good_fit", "acceptable", "unacceptable_3d", "unacceptable_2d")
+__all__ = ["QUALITIES", "Clock", "ReadOnly", "StartOutcome", "Study"]
 Clock = Callable[[], dt.datetime]
 
-
-def utcnow() -> dt.datetime:
-    return dt.datetime.now(dt.UTC)
-
-
-@dataclass
-class Assignment:
-    assignment_id: str
-    batch_id: str
-    annotator_id: str
-    token_hash: str
-    created_at: dt.datetime
-    expires_at: dt.datetime
-    completed: bool = False
-    answers: dict[str, dict] = field(default_factory=dict)  # task_id -> judgement (as a dict)
-
-    def expired(self, now: dt.datetime) -> bool:
-        return not self.completed and now >= self.expires_at
-
-    def read_only(self, now: dt.datetime) -> bool:
-        return self.completed or self.expired(now)
+MESSAGES = {
+    "not_qualified": "Thank you for taking part. Your answers did not meet the qualification criteria, so no "
+                     "further batches are available to you.",
+    "all_done": "Thank you: every batch of this study is done.",
+    "none_open": "Thank you: there is no batch left for you at the moment. Please try again later.",
+}
 
 
 @dataclass(frozen=True)
 class StartOutcome:
-    """What /start does: send to an assignment (token) or show a message (no work, not qualified)."""
+    """What /start does: send to an assignment (token) or show a message (not qualified, nothing left)."""
 
     token: str | None = None
     message: str | None = None
 
 
+class ReadOnly(RuntimeError):
+    """An answer to a completed or expired assignment."""
+
+
+def _f(row: Any, name: str) -> Any:
+    v = row.get(name) if isinstance(row, dict) else getattr(row, name)
+    return getattr(v, "value", v)
+
+
 class Study:
-    def __init__(self, ws: Workspace, tasks: TasksDir, config: Config, clock: Clock = utcnow):
+    def __init__(self, ws: Workspace, tasks: TasksDir, config: Config, clock: Clock = now_utc):
         self.ws = ws
         self.tasks = tasks
         self.cfg = config["annotation"]
         self.clock = clock
         self.secret = _load_secret(ws.root / "annotation" / "secret")
-        self.assignments: dict[str, Assignment] = {}
-        self.by_token_hash: dict[str, Assignment] = {}
-        self.by_annotator: dict[str, list[Assignment]] = {}
+        for name in ("assignments", "judgements"):
+            ws.ensure_table(name)
+        self.state = read_state(ws)
+        self._check_dir()
+        self.by_token_hash: dict[str, str] = {}  # the latest token hash of each assignment -> assignment_id
+        self._hash_of: dict[str, str] = {}  # assignment_id -> its latest token hash
+        self.by_annotator: dict[str, list[str]] = {}
+        self._issued: dict[str, str] = {}  # assignment_id -> its token, for this process's lifetime
+        for aid, row in self.state.assignments.items():
+            self._index(aid, row)
         self._pending: dict[tuple[str, str], asyncio.Future] = {}
         self._queue: asyncio.Queue | None = None
         self._writer: asyncio.Task | None = None
-        self.truth = rules.load_truth(ws, tasks)
-        for name in ("assignments", "judgements"):
-            ws.ensure_table(name)
-        self._load()
+        self._loop: asyncio.AbstractEventLoop | None = None
 
-    # -- loading ---------------------------------------------------------------------------------
-    def _load(self) -> None:
-        """Rebuild the state from the tables (after a restart or a kill, every acknowledged write is there)."""
-        rows = self.ws.read("assignments").to_pylist()
-        rows.sort(key=lambda r: (r["created_at"], r["state"] != "active"))
-        for r in rows:
-            a = self.assignments.get(r["assignment_id"])
-            if a is None:
-                if r["batch_id"] not in self.tasks.batches:
-                    continue  # a batch no longer in DIR: kept in the table, not served
-                a = Assignment(r["assignment_id"], r["batch_id"], r["annotator_id"], r["token_hash"],
-                               r["created_at"], r["expires_at"])
-                self._index(a)
-            if r["state"] == "completed":
-                a.completed = True
-        for j in self.ws.read("judgements").to_pylist():
-            a = self.assignments.get(j["assignment_id"])
-            if a is not None:
-                a.answers.setdefault(j["task_id"], j)
+    def _check_dir(self) -> None:
+        """Every batch and task DIR serves must be this workspace's, with the same letters."""
+        for b in self.tasks.batches.values():
+            if b.batch_id not in self.state.batches:
+                raise TasksDirError(f"{self.tasks.root}: batch {b.batch_id!r} is not in the workspace {self.ws.root}'s "
+                                    "task_batches table; serve the DIR with the workspace that built it")
+            for t in b.tasks:
+                row = self.state.tasks.get(t.task_id)
+                if row is None or _f(row, "batch_id") != b.batch_id:
+                    raise TasksDirError(f"{self.tasks.root}: task {t.task_id!r} of batch {b.batch_id!r} is not in the "
+                                        f"workspace {self.ws.root}'s tasks table under that batch")
+                letters = [_f(c, "letter") for c in _f(row, "candidates")]
+                if list(t.letters) != letters:
+                    raise TasksDirError(f"{self.tasks.root}: task {t.task_id!r} shows letters {list(t.letters)}, "
+                                        f"the workspace has {letters}")
 
-    def _index(self, a: Assignment) -> None:
-        self.assignments[a.assignment_id] = a
-        self.by_token_hash[a.token_hash] = a
-        self.by_annotator.setdefault(a.annotator_id, []).append(a)
+    def _index(self, aid: str, row: Any) -> None:
+        if _f(row, "batch_id") not in self.tasks.batches:
+            return  # a batch no longer in DIR: kept in the tables, not served
+        h = _f(row, "token_hash")
+        if h:
+            old = self._hash_of.get(aid)
+            if old is not None and old != h:
+                self.by_token_hash.pop(old, None)  # a superseded token opens nothing
+            self.by_token_hash[h] = aid
+            self._hash_of[aid] = h
+        mine = self.by_annotator.setdefault(_f(row, "annotator_id"), [])
+        if aid not in mine:
+            mine.append(aid)
 
     # -- tokens ----------------------------------------------------------------------------------
-    def token_for(self, assignment_id: str) -> str:
-        mac = hmac.new(self.secret, b"assignment:" + assignment_id.encode(), hashlib.sha256).digest()
-        return base64.urlsafe_b64encode(mac).rstrip(b"=").decode()
-
     def annotator_cookie(self, annotator_id: str) -> str:
         mac = hmac.new(self.secret, b"annotator:" + annotator_id.encode(), hashlib.sha256).digest()
         return base64.urlsafe_b64encode(mac).rstrip(b"=").decode()
 
-    def resolve(self, token: str, cookie: str | None) -> Assignment | None:
-        """The assignment of ``token`` when the request comes from its annotator (the cookie /start set);
-        None for an unknown, tampered or foreign token (the caller answers one 404 for all)."""
-        if len(token) > 128:
+    def resolve(self, token: str, cookie: str | None) -> str | None:
+        """The assignment id of ``token`` when the request comes from its annotator (the cookie /start set);
+        None for an unknown, tampered, superseded or foreign token (the caller answers one 404 for all)."""
+        if len(token) > 128 or cookie is None:
             return None
-        a = self.by_token_hash.get(hashlib.sha256(token.encode()).hexdigest())
-        if a is None or cookie is None:
+        aid = self.by_token_hash.get(hash_token(token))
+        if aid is None:
             return None
-        if not hmac.compare_digest(cookie.encode(), self.annotator_cookie(a.annotator_id).encode()):
+        row = self.state.assignments[aid]
+        if _f(row, "token_hash") != hash_token(token):
             return None
-        return a
+        if not hmac.compare_digest(cookie.encode(), self.annotator_cookie(_f(row, "annotator_id")).encode()):
+            return None
+        return aid
+
+    # -- queries ---------------------------------------------------------------------------------
+    def assignment(self, aid: str) -> Any:
+        return self.state.assignments[aid]
+
+    def batch(self, aid: str) -> BatchManifest:
+        return self.tasks.batches[_f(self.state.assignments[aid], "batch_id")]
+
+    def answers(self, aid: str) -> dict[str, Any]:
+        return self.state.judgements.get(aid, {})
+
+    def completed(self, aid: str) -> bool:
+        return len(self.answers(aid)) == len(self.batch(aid).tasks)
+
+    def expired(self, aid: str) -> bool:
+        return not self.completed(aid) and not is_open(self.state.assignments[aid], self.clock())
+
+    def read_only(self, aid: str) -> bool:
+        return self.completed(aid) or self.expired(aid)
+
+    def first_open_index(self, aid: str) -> int:
+        answers = self.answers(aid)
+        for i, t in enumerate(self.batch(aid).tasks):
+            if t.task_id not in answers:
+                return i
+        return len(self.batch(aid).tasks)
+
+    def verdict(self, aid: str) -> str | None:
+        """The library's review of a completed assignment (qualified | not_qualified | accepted | discarded)."""
+        r = self.state.review(aid)
+        return None if r is None else str(r.verdict)
 
     # -- the flow --------------------------------------------------------------------------------
-    def batch(self, a: Assignment) -> BatchManifest:
-        return self.tasks.batches[a.batch_id]
-
-    def qualification(self, annotator_id: str) -> str:
-        """``qualified`` | ``failed`` | ``pending`` (no completed screening batch yet); qualified when DIR
-        holds no screening batch."""
-        if not self.tasks.screening:
-            return "qualified"
-        done = [a for a in self.by_annotator.get(annotator_id, [])
-                if a.completed and self.batch(a).kind == "screening"]
-        if not done:
-            return "pending"
-        return "qualified" if any(self.screening_passed(a) for a in done) else "failed"
-
-    def screening_passed(self, a: Assignment) -> bool:
-        return rules.screening_passed(self.truth, self.batch(a), list(a.answers.values()))
-
-    async def start(self, annotator_id: str) -> StartOutcome:
+    async def start(self, annotator_id: str, external_ids: dict[str, str]) -> StartOutcome:
         now = self.clock()
-        mine = self.by_annotator.get(annotator_id, [])
-        open_ = [a for a in mine if not a.read_only(now)]
-        if open_:
-            return StartOutcome(token=self.token_for(open_[0].assignment_id))
-        status = self.qualification(annotator_id)
-        if status == "failed":
-            return StartOutcome(message="Thank you for taking part. Your answers did not meet the qualification "
-                                        "criteria, so no further batches are available to you.")
-        if status == "pending":
-            batch = rules.next_screening_batch(self.tasks.screening, mine)
-        else:
-            batch = rules.next_main_batch(self.tasks.main, annotator_id, self.assignments.values(), self.truth, now)
-        if batch is None:
-            return StartOutcome(message="Thank you: there is no batch left for you at the moment.")
-        a = await self._create(annotator_id, batch.batch_id, now)
-        return StartOutcome(token=self.token_for(a.assignment_id))
+        nb = self.state.next_batch(annotator_id, now)
+        if nb.assignment_id is not None:  # resume the open assignment
+            aid = nb.assignment_id
+            token = self._issued.get(aid)
+            if token is None:  # issued before a restart: only its hash is known, so issue a new one
+                token = new_token()
+                row = {**_plain(self.state.assignments[aid]), "token_hash": hash_token(token),
+                       "updated_at": _after(now, self.state.assignments[aid])}
+                await self._write("assignments", AssignmentRow.model_validate(row))
+                self._add_assignment(row)
+                self._issued[aid] = token
+            return StartOutcome(token=token)
+        if nb.batch_id is None:
+            return StartOutcome(message=MESSAGES.get(nb.reason or "", MESSAGES["none_open"]))
+        if nb.batch_id not in self.tasks.batches:
+            return StartOutcome(message=MESSAGES["none_open"])  # a batch of the workspace this DIR does not hold
+        token = new_token()
+        row = AssignmentRow(assignment_id=new_id("a"), batch_id=nb.batch_id, annotator_id=annotator_id,
+                            state="active", token_hash=hash_token(token), created_at=now, updated_at=now,
+                            expires_at=now + dt.timedelta(minutes=self.cfg.expiry_minutes),
+                            external_ids=external_ids)
+        await self._write("assignments", row)
+        self._add_assignment(row.model_dump())
+        self._issued[row.assignment_id] = token
+        return StartOutcome(token=token)
 
-    async def _create(self, annotator_id: str, batch_id: str, now: dt.datetime) -> Assignment:
-        aid = uuid.uuid4().hex
-        a = Assignment(aid, batch_id, annotator_id, hashlib.sha256(self.token_for(aid).encode()).hexdigest(),
-                       now, now + dt.timedelta(minutes=self.cfg.expiry_minutes))
-        await self._write("assignments", self._assignment_row(a, "active"))
-        self._index(a)
-        return a
+    def _add_assignment(self, row: dict) -> None:
+        self.state.add_assignment(row)
+        self._index(row["assignment_id"], row)
 
-    def _assignment_row(self, a: Assignment, state: str) -> AssignmentRow:
-        return AssignmentRow(assignment_id=a.assignment_id, batch_id=a.batch_id, annotator_id=a.annotator_id,
-                             state=state, token_hash=a.token_hash, created_at=a.created_at,
-                             expires_at=a.expires_at)
-
-    def first_open_index(self, a: Assignment) -> int:
-        for i, t in enumerate(self.batch(a).tasks):
-            if t.task_id not in a.answers:
-                return i
-        return len(self.batch(a).tasks)
-
-    async def submit(self, a: Assignment, index: int, choice: str | None, quality: str) -> tuple[dict, bool]:
+    async def submit(self, aid: str, index: int, choice: str | None, quality: str) -> tuple[Any, bool]:
         """Record the answer to task ``index``; (the judgement, whether this call wrote it). A task already
         answered returns its first judgement and writes nothing. The caller has validated the answer."""
-        task = self.batch(a).tasks[index]
-        key = (a.assignment_id, task.task_id)
-        if task.task_id in a.answers:
-            return a.answers[task.task_id], False
+        task = self.batch(aid).tasks[index]
+        prev = self.state.judgement_for(aid, task.task_id)
+        if prev is not None:
+            return prev, False
+        key = (aid, task.task_id)
         pending = self._pending.get(key)
-        if pending is not None:  # the same task submitted twice at once: the second waits for the first
+        if pending is not None:  # the same task sent twice at once: the second waits for the first
             return await asyncio.shield(pending), False
+        if self.read_only(aid):
+            raise ReadOnly("this assignment has expired" if self.expired(aid) else "this assignment is completed")
         now = self.clock()
-        if a.read_only(now):
-            raise ReadOnly("this assignment has expired" if a.expired(now) else "this assignment is completed")
         fut = asyncio.get_running_loop().create_future()
         self._pending[key] = fut
+        a = self.state.assignments[aid]
         try:
-            row = JudgementRow(judgement_id=_judgement_id(a.assignment_id, task.task_id),
-                               assignment_id=a.assignment_id, task_id=task.task_id, annotator_id=a.annotator_id,
-                               choice=choice, quality=quality, submitted_at=now)
+            row = JudgementRow(judgement_id=new_id("j"), assignment_id=aid, task_id=task.task_id,
+                               annotator_id=_f(a, "annotator_id"), choice=choice, quality=quality, submitted_at=now)
             await self._write("judgements", row)
-            row = row.model_dump()
-            a.answers[task.task_id] = row
-            fut.set_result(row)
+            j = row.model_dump()
+            self.state.add_judgement(j)
+            fut.set_result(j)
         except BaseException as e:
             fut.set_exception(e)
             fut.exception()  # retrieved: a lone failure is not logged as never retrieved
             raise
         finally:
             del self._pending[key]
-        if len(a.answers) == len(self.batch(a).tasks) and not a.completed:
-            await self._write("assignments", self._assignment_row(a, "completed"))
-            a.completed = True
-        return row, True
+        if self.completed(aid) and _f(self.state.assignments[aid], "state") == "active":
+            done = {**_plain(self.state.assignments[aid]), "state": "completed", "updated_at": _after(now, a)}
+            await self._write("assignments", AssignmentRow.model_validate(done))
+            self.state.add_assignment(done)
+        return j, True
 
     # -- durable writes --------------------------------------------------------------------------
     async def _write(self, table: str, row: AssignmentRow | JudgementRow) -> None:
-        if self._queue is None:
-            self._queue = asyncio.Queue()
-            self._writer = asyncio.create_task(self._write_loop())
+        loop = asyncio.get_running_loop()
+        if self._queue is None or self._loop is not loop:  # one writer per event loop (tests run several)
+            self._loop, self._queue = loop, asyncio.Queue()
+            self._writer = asyncio.create_task(self._write_loop(self._queue))
         fut = asyncio.get_running_loop().create_future()
         await self._queue.put((table, row, fut))
         await fut
 
-    async def _write_loop(self) -> None:
-        assert self._queue is not None
+    async def _write_loop(self, queue: asyncio.Queue) -> None:
         while True:
-            items = [await self._queue.get()]
-            while not self._queue.empty():
-                items.append(self._queue.get_nowait())
-            for table in ("assignments", "judgements"):
+            items = [await queue.get()]
+            while not queue.empty():
+                items.append(queue.get_nowait())
+            for table, write in (("assignments", append_assignments), ("judgements", append_judgements)):
                 group = [(r, f) for t, r, f in items if t == table]
                 if not group:
                     continue
                 try:
-                    await asyncio.to_thread(self._write_part, table, [r for r, _ in group])
+                    await asyncio.to_thread(write, self.ws, [r for r, _ in group], "app")
                 except Exception as e:  # noqa: BLE001 - every waiting request gets the error (a 500), none is lost silently
                     for _, f in group:
                         if not f.done():
@@ -253,36 +280,33 @@ class Study:
                     if not f.done():
                         f.set_result(None)
 
-    def _write_part(self, table: str, rows: list[AssignmentRow | JudgementRow]) -> None:
-        data: pa.Table = rows_to_table(type(rows[0]), rows)
-        stamp = utcnow().strftime("%Y%m%dT%H%M%S")
-        self.ws.write_part(table, f"app-{stamp}-{uuid.uuid4().hex[:12]}.parquet", data,
-                           note={"writer": "serve-annotation", "rows": len(rows)})
-
     async def close(self) -> None:
         if self._writer is not None:
             self._writer.cancel()
 
 
-class ReadOnly(RuntimeError):
-    """An answer to a completed or expired assignment."""
+def _plain(row: Any) -> dict:
+    return dict(row) if isinstance(row, dict) else row.model_dump()
 
 
-def _judgement_id(assignment_id: str, task_id: str) -> str:
-    """Stable per (assignment, task): a retry after a lost response names the same judgement."""
-    return hashlib.blake2b(f"{assignment_id}\x00{task_id}".encode(), digest_size=16).hexdigest()
+def _after(now: dt.datetime, row: Any) -> dt.datetime:
+    """``now``, or 1 µs after the row's updated_at when the clock has not moved past it (the latest row wins)."""
+    prev = _f(row, "updated_at")
+    if prev is not None and prev.tzinfo is None:
+        prev = prev.replace(tzinfo=dt.UTC)
+    return now if prev is None or now > prev else prev + dt.timedelta(microseconds=1)
 
 
 def _load_secret(path: Path) -> bytes:
-    """The study's token secret: read it, or create it once (exclusively, so two servers agree)."""
+    """The study's cookie secret: read it, or create it once (exclusively, so two servers agree)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     try:
         fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
     except FileExistsError:
         data = path.read_bytes()
         if len(data) < 32:
-            raise RuntimeError(f"{path}: the annotation token secret is shorter than 32 bytes; remove it to make a "
-                               "new one (every issued link stops working)") from None
+            raise RuntimeError(f"{path}: the annotation cookie secret is shorter than 32 bytes; remove it to make a "
+                               "new one (annotators then open their start link again)") from None
         return data
     with os.fdopen(fd, "wb") as f:
         f.write(secrets.token_bytes(32))

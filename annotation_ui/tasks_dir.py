@@ -1,4 +1,5 @@
-"""Reading a tasks DIR (what `datagen tasks build` writes): one JSON manifest per batch and the PNGs it names.
+"""Reading a tasks DIR (what `datagen tasks build` writes, docs/human.md): the index, one JSON manifest per
+batch and the PNGs they name.
 
 The DIR holds only what a browser may see (no gold flag, generator or answer), so everything read here
 may be sent to an annotator. The app serves only the images the manifests name, by their file name (a
@@ -12,7 +13,10 @@ import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from datagen.human import TaskDir, TaskDirError
+
 IMAGE_NAME = re.compile(r"^[0-9a-f]{8,128}\.png$")
+COLOR = re.compile(r"^#[0-9a-fA-F]{6}$")
 LETTERS = ("A", "B", "C", "D", "E")
 
 
@@ -23,6 +27,7 @@ class TasksDirError(ValueError):
 @dataclass(frozen=True)
 class CandidateImages:
     letter: str
+    color: str  # "#rrggbb": the letter's wireframe colour in the overlay
     crop: str
     views: tuple[str, ...]
 
@@ -32,6 +37,7 @@ class TaskPage:
     """One task as the browser sees it: image names (served under /img/) and the letters shown."""
 
     task_id: str
+    category: str
     overlay: str
     candidates: tuple[CandidateImages, ...]
 
@@ -75,28 +81,33 @@ def _image(root: Path, manifest: Path, rel: object, images: dict[str, Path], whe
 
 
 def load_tasks_dir(root: Path | str) -> TasksDir:
-    """Read every ``manifests/*.json`` of a tasks DIR; raise :class:`TasksDirError` naming the file and task
-    on anything the app cannot serve (an unknown kind, a letter outside A-E, an image outside DIR)."""
+    """Read a tasks DIR (docs/human.md: ``index.json``, ``batches/<batch_id>.json``, ``images/``) through
+    :class:`datagen.human.TaskDir`; raise :class:`TasksDirError` naming the file and task on anything the
+    app cannot serve (an unknown kind, a letter outside A-E, an image outside DIR or missing)."""
     root = Path(root)
-    mdir = root / "manifests"
-    if not mdir.is_dir():
-        raise TasksDirError(f"{root} is not a tasks DIR (no manifests/ folder); build one with `datagen tasks build`")
-    out = TasksDir(root=root)
-    for path in sorted(mdir.glob("*.json")):
+    try:
+        td = TaskDir(root)
+        index = td.index()
+    except (TaskDirError, json.JSONDecodeError) as e:
+        raise TasksDirError(str(e)) from None
+    out = TasksDir(root=td.root)
+    for entry in index.get("batches", []):
+        batch_id = entry.get("batch_id")
+        path = td.root / str(entry.get("manifest", ""))
         try:
             m = json.loads(path.read_text())
         except (OSError, json.JSONDecodeError) as e:
-            raise TasksDirError(f"{path}: not a readable JSON manifest: {e}") from None
-        try:
-            batch_id, kind, tasks = m["batch_id"], m["kind"], m["tasks"]
-        except (KeyError, TypeError):
-            raise TasksDirError(f"{path}: a manifest needs batch_id, kind and tasks") from None
+            raise TasksDirError(f"{path}: not a readable JSON manifest (batch {batch_id!r} of index.json): "
+                                f"{e}") from None
+        kind, tasks = m.get("kind"), m.get("tasks")
+        if m.get("batch_id") != batch_id:
+            raise TasksDirError(f"{path}: batch_id {m.get('batch_id')!r}, index.json says {batch_id!r}")
         if kind not in ("main", "screening"):
             raise TasksDirError(f"{path}: batch {batch_id!r}: kind {kind!r} is not main or screening")
         if batch_id in out.batches:
-            raise TasksDirError(f"{path}: batch {batch_id!r} appears in two manifests")
+            raise TasksDirError(f"{path}: batch {batch_id!r} is listed twice in index.json")
         pages = []
-        for t in tasks:
+        for t in tasks or []:
             tid = t.get("task_id") if isinstance(t, dict) else None
             if not isinstance(tid, str) or not tid:
                 raise TasksDirError(f"{path}: batch {batch_id!r}: a task without a task_id")
@@ -105,19 +116,20 @@ def load_tasks_dir(root: Path | str) -> TasksDir:
                 letter = c.get("letter")
                 if letter not in LETTERS or letter in {x.letter for x in cands}:
                     raise TasksDirError(f"{path}: task {tid!r}: letter {letter!r} is not one of A-E or repeats")
-                views = c.get("views") or []
+                color = c.get("color") if isinstance(c.get("color"), str) and COLOR.match(c["color"]) else "#777777"
                 cands.append(CandidateImages(
-                    letter=letter,
-                    crop=_image(root, path, c.get("crop"), out.images, f"task {tid!r} candidate {letter}"),
-                    views=tuple(_image(root, path, v, out.images, f"task {tid!r} candidate {letter}")
-                                for v in views)))
+                    letter=letter, color=color,
+                    crop=_image(td.root, path, c.get("crop"), out.images, f"task {tid!r} letter {letter}"),
+                    views=tuple(_image(td.root, path, v, out.images, f"task {tid!r} letter {letter}")
+                                for v in c.get("views") or [])))
             if not cands:
                 raise TasksDirError(f"{path}: task {tid!r} has no candidate")
-            pages.append(TaskPage(task_id=tid, overlay=_image(root, path, t.get("overlay"), out.images,
-                                                              f"task {tid!r}"), candidates=tuple(cands)))
+            pages.append(TaskPage(task_id=tid, category=str(t.get("category") or ""),
+                                  overlay=_image(td.root, path, t.get("image"), out.images, f"task {tid!r}"),
+                                  candidates=tuple(cands)))
         if not pages:
             raise TasksDirError(f"{path}: batch {batch_id!r} has no task")
         out.batches[batch_id] = BatchManifest(batch_id=batch_id, kind=kind, tasks=tuple(pages))
     if not out.batches:
-        raise TasksDirError(f"{mdir} holds no manifest (*.json); build one with `datagen tasks build`")
+        raise TasksDirError(f"{td.root / 'index.json'} lists no batch; build them with `datagen tasks build`")
     return out

@@ -3,9 +3,7 @@ workspace tables (tasks, task_batches), and helpers that run the app's server in
 
 from __future__ import annotations
 
-import hashlib
-import io
-import json
+import datetime as dt
 import os
 import random
 import signal
@@ -17,80 +15,87 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import httpx
-from PIL import Image
+import numpy as np
 
+from datagen.human import TaskDir, append_rows
 from datagen.store import Workspace
-from schemas import rows_to_table
 from schemas.human import TaskBatchRow, TaskRow
 
 REPO = Path(__file__).resolve().parents[1]
 LETTERS = "ABCDE"
+GENERATORS = ("sam3d", "ransac_pca", "detany3d", "labelany3d", "3dmood")
 
 
 @dataclass
 class StudyFixture:
     ws: Path
     tasks_dir: Path
-    truth: dict[str, dict] = field(default_factory=dict)  # task_id -> {gold, expected_choice, letters}
+    truth: dict[str, dict] = field(default_factory=dict)  # task_id -> {role, answer_letter, letters}
     batches: dict[str, dict] = field(default_factory=dict)  # batch_id -> {kind, task_ids}
 
 
-def _png(rng: random.Random, out: Path) -> str:
-    im = Image.new("RGB", (48, 32), tuple(rng.randrange(256) for _ in range(3)))
-    buf = io.BytesIO()
-    im.save(buf, format="PNG")
-    data = buf.getvalue()
-    name = hashlib.blake2b(data, digest_size=16).hexdigest()
-    p = out / "images" / name[:2] / f"{name}.png"
-    p.parent.mkdir(parents=True, exist_ok=True)
-    p.write_bytes(data)
-    return str(p.relative_to(out))
+def _png(rng: random.Random, out: TaskDir, size: tuple[int, int] = (48, 32)) -> str:
+    return out.write_png(np.full((size[1], size[0], 3), [rng.randrange(256) for _ in range(3)], dtype=np.uint8))
 
 
 def build_study(root: Path, main_batches: int = 2, main_tasks: int = 6, main_gold: int = 2,
                 screening: bool = True, seed: int = 0) -> StudyFixture:
-    """A workspace plus a tasks DIR: one screening batch (3 known-bad + 7 with a known best letter) when
-    ``screening``, and ``main_batches`` batches of ``main_tasks`` tasks, ``main_gold`` of them gold."""
+    """A workspace plus a tasks DIR in the documented layout, written with the library's writers (TaskDir,
+    append_rows): one screening batch (3 known-bad + 7 with a known best letter) when ``screening``, and
+    ``main_batches`` batches of ``main_tasks`` tasks, ``main_gold`` of them gold. Task rows carry made-up
+    generators (never served); the images are flat colours."""
     rng = random.Random(seed)
     ws = Workspace.init(root / "ws")
-    out = root / "tasks"
-    (out / "manifests").mkdir(parents=True)
-    fx = StudyFixture(ws.root, out)
+    out = TaskDir(root / "tasks")
+    fx = StudyFixture(ws.root, out.root)
+    now = dt.datetime(2026, 1, 1, tzinfo=dt.UTC)
     task_rows, batch_rows = [], []
     plan = [("screening-0001", "screening", 10, 3)] if screening else []
     plan += [(f"main-{k:04d}", "main", main_tasks, main_gold) for k in range(main_batches)]
-    for batch_id, kind, n, n_gold in plan:
+    for pos, (batch_id, kind, n, n_special) in enumerate(plan):
+        special = set(rng.sample(range(n), n_special))
         tasks = []
-        gold_idx = set(rng.sample(range(n), n_gold))
         for i in range(n):
             tid = f"{batch_id}:t{i:03d}"
             letters = list(LETTERS[: rng.randint(2, 5)])
-            is_gold = i in gold_idx
-            expected = None if is_gold else rng.choice(letters)
-            fx.truth[tid] = {"gold": is_gold, "expected_choice": expected, "letters": letters}
-            task_rows.append(TaskRow(task_id=tid, batch_id=batch_id, annotation_id=f"ann:{tid}", letters=letters,
-                                     candidate_ids=[f"cand:{tid}:{c}" for c in letters], gold=is_gold,
-                                     expected_choice=expected))
-            tasks.append({"task_id": tid, "overlay": _png(rng, out), "candidates": [
-                {"letter": c, "crop": _png(rng, out), "views": [_png(rng, out) for _ in range(3)]} for c in letters]})
-        (out / "manifests" / f"{batch_id}.json").write_text(json.dumps({"batch_id": batch_id, "kind": kind,
-                                                                         "tasks": tasks}))
-        batch_rows.append(TaskBatchRow(batch_id=batch_id, kind=kind, task_ids=[t["task_id"] for t in tasks]))
-        fx.batches[batch_id] = {"kind": kind, "task_ids": [t["task_id"] for t in tasks]}
-    ws.write_part("tasks", "fixture.parquet", rows_to_table(TaskRow, task_rows))
-    ws.write_part("task_batches", "fixture.parquet", rows_to_table(TaskBatchRow, batch_rows))
+            if kind == "screening":
+                role = "screening_bad" if i in special else "screening_best"
+            else:
+                role = "gold" if i in special else "regular"
+            answer = rng.choice(letters) if role == "screening_best" else None
+            fx.truth[tid] = {"role": role, "answer_letter": answer, "letters": letters}
+            cands = [{"letter": c, "candidate_id": f"cand:{tid}:{c}", "generator": rng.choice(GENERATORS),
+                      "crop_png": _png(rng, out), "view_pngs": [_png(rng, out) for _ in range(3)]} for c in letters]
+            tasks.append(TaskRow(task_id=tid, batch_id=batch_id, position=i, role=role,
+                                 split="screening" if kind == "screening" else "val", image_id=f"img:{tid}",
+                                 annotation_id=f"ann:{tid}", category_id="chair", box_xyxy=[0, 0, 10, 10],
+                                 candidates=cands, answer_letter=answer, overlay_png=_png(rng, out, (320, 240)),
+                                 seed=seed, created_at=now))
+        batch = TaskBatchRow(batch_id=batch_id, kind=kind, split="screening" if kind == "screening" else "val",
+                             position=pos, n_tasks=n, n_gold=n_special, manifest=out.manifest_path(batch_id),
+                             tasks_dir=str(out.root), seed=seed, created_at=now)
+        out.write_manifest(batch, tasks, {"chair": "chair"})
+        task_rows += tasks
+        batch_rows.append(batch)
+        fx.batches[batch_id] = {"kind": kind, "task_ids": [t.task_id for t in tasks]}
+    out.write_index()
+    append_rows(ws, "tasks", task_rows, writer="build")
+    append_rows(ws, "task_batches", batch_rows, writer="build")
     return fx
 
 
 def good_answer(truth: dict) -> dict:
-    """What a careful annotator answers: a gold task flagged unacceptable, else the known best letter."""
-    if truth["gold"]:
+    """What a careful annotator answers: a known-bad task flagged unacceptable, the known best letter, and for a
+    regular task its first letter."""
+    if truth["role"] in ("gold", "screening_bad"):
         return {"choice": None, "quality": "unacceptable_3d"}
-    return {"choice": truth["expected_choice"], "quality": "good_fit"}
+    if truth["role"] == "screening_best":
+        return {"choice": truth["answer_letter"], "quality": "good_fit"}
+    return {"choice": truth["letters"][0], "quality": "good_fit"}
 
 
 def bad_answer(truth: dict) -> dict:
-    """A careless annotator: always the first letter, always good_fit (fails gold and screening)."""
+    """A careless annotator: always the first letter, always good_fit (fails gold and screening's Filter 1)."""
     return {"choice": truth["letters"][0], "quality": "good_fit"}
 
 

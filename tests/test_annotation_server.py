@@ -201,8 +201,11 @@ def test_kill_9_mid_batch_loses_no_acknowledged_answer(tmp_path):
         assert set(acked) <= stored
         b = Annotator(server2.url, "kill-a")
         b.start()
-        assert b.token == token  # the same assignment after the restart
-        page = b.get(f"/a/{token}")
+        # the same assignment after the restart, under a new token (only the old one's hash was stored)
+        assert b.token != token and b.get(f"/a/{token}").status_code == 404
+        assert {j["assignment_id"] for j in _judgements(fx)} == {
+            r["assignment_id"] for r in Workspace(fx.ws).read("assignments").to_pylist()}
+        page = b.get(f"/a/{b.token}")
         start = int(page.text.split('data-start="')[1].split('"')[0])
         assert start == len(stored)  # the page goes on at the first unanswered task
         assert b.task(start).json()["answer"] is None and b.task(0).json()["answer"] is not None

@@ -26,6 +26,7 @@
     $("progress").textContent = "Task " + (index + 1) + " of " + total;
     $("progress-bar").value = task.answered;
     $("overlay").src = task.overlay;
+    $("category").textContent = task.category || "object";
     const box = $("candidates");
     box.replaceChildren();
     task.candidates.forEach((c, k) => {
@@ -33,6 +34,7 @@
       b.type = "button"; b.className = "choice letter-" + c.letter; b.dataset.choice = c.letter;
       const label = document.createElement("span");
       label.className = "label"; label.textContent = (k + 1) + " · " + c.letter;
+      label.style.color = c.color; // the wireframe's colour in the overlay (set through the CSSOM: CSP-safe)
       b.append(label, img(c.crop, "candidate " + c.letter + " projected", "crop"));
       c.views.forEach((v, n) => b.append(img(v, "candidate " + c.letter + " view " + (n + 1), "view")));
       b.addEventListener("click", () => setChoice(c.letter));

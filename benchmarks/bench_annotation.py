@@ -1,0 +1,149 @@
+"""Loopback load test of the annotation web app: simulated annotators against `datagen serve-annotation`.
+
+    .venv/bin/python benchmarks/bench_annotation.py --annotators 100 --concurrency 20 --tasks-each 10
+    .venv/bin/python benchmarks/bench_annotation.py -w WS --tasks DIR      # a study `datagen tasks build` wrote
+
+Starts the server in a subprocess on a free loopback port (one uvicorn process, as in production), then
+runs ``--annotators`` simulated annotators, at most ``--concurrency`` at once; each one opens its start
+link, its batch page, and fetches and answers ``--tasks-each`` tasks one after the other (a fixed
+number of requests in all: annotators x (2 + 2 x tasks-each); the run stops by itself). Then it stops
+the server and reads the workspace's ``judgements`` table: an answer acknowledged (200 with its
+judgement id) but missing there is a lost answer. Prints p50 / p95 / max latency per request kind,
+the errors (non-2xx or failed connections) and the lost answers. Without ``-w``/``--tasks`` it builds
+a synthetic study (tests/annotation_fixtures.py: one screening batch of 10 tasks, which every
+annotator gets first).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import psutil
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from datagen.store import Workspace  # noqa: E402
+from tests.annotation_fixtures import Server, StudyFixture, build_study  # noqa: E402
+
+
+async def _annotator(base: str, pid: str, tasks_each: int, times: dict[str, list[float]], errors: list[str],
+                     acked: list[str], transport: httpx.AsyncHTTPTransport) -> None:
+    # One client (cookie jar) per annotator over one shared connection pool: building a client per annotator
+    # builds an SSL context each time, which would stall the load generator's event loop.
+    c = httpx.AsyncClient(base_url=base, timeout=30, follow_redirects=False, transport=transport)
+
+    async def timed(kind: str, method: str, url: str, **kw) -> httpx.Response | None:
+        t0 = time.perf_counter()
+        try:
+            r = await c.request(method, url, **kw)
+        except httpx.HTTPError as e:
+            errors.append(f"{kind}: {type(e).__name__}")
+            return None
+        times[kind].append(time.perf_counter() - t0)
+        if r.status_code >= 400 or (kind == "start" and r.status_code != 302):
+            errors.append(f"{kind}: HTTP {r.status_code}")
+            return None
+        return r
+
+    r = await timed("start", "GET", "/start", params={"PROLIFIC_PID": pid, "STUDY_ID": "load", "SESSION_ID": pid})
+    if r is None:
+        return
+    token = r.headers["location"].rsplit("/", 1)[1]
+    if await timed("page", "GET", f"/a/{token}") is None:
+        return
+    for i in range(tasks_each):
+        r = await timed("task_fetch", "GET", f"/api/a/{token}/tasks/{i}")
+        if r is None:
+            return
+        t = r.json()
+        r = await timed("submit", "POST", f"/api/a/{token}/tasks/{i}",
+                        json={"choice": t["letters"][i % len(t["letters"])], "quality": "acceptable"})
+        if r is None:
+            return
+        acked.append(r.json()["judgement_id"])
+        if r.json()["done"]:
+            return
+
+
+async def _run(base: str, annotators: int, concurrency: int,
+               tasks_each: int) -> tuple[dict, list[str], list[str], float]:
+    times: dict[str, list[float]] = {k: [] for k in ("start", "page", "task_fetch", "submit")}
+    errors: list[str] = []
+    acked: list[str] = []
+    gate = asyncio.Semaphore(concurrency)
+    transport = httpx.AsyncHTTPTransport(limits=httpx.Limits(max_connections=concurrency))
+
+    async def one(k: int) -> None:
+        async with gate:
+            await _annotator(base, f"load-{k:05d}", tasks_each, times, errors, acked, transport)
+
+    t0 = time.perf_counter()
+    async with transport:
+        await asyncio.gather(*(one(k) for k in range(annotators)))
+    return times, errors, acked, time.perf_counter() - t0
+
+
+def run_load(fx: StudyFixture, annotators: int = 100, concurrency: int = 20, tasks_each: int = 10,
+             env: dict[str, str] | None = None) -> dict:
+    """Serve ``fx`` in a subprocess, run the load, stop the server; the figures as a dict."""
+    with Server(fx, env=env) as server:
+        proc = psutil.Process(server.proc.pid)
+        cpu0 = sum(proc.cpu_times()[:2])
+        times, errors, acked, wall = asyncio.run(_run(server.url, annotators, concurrency, tasks_each))
+        server_cpu = sum(proc.cpu_times()[:2]) - cpu0
+    stored = {j for j in Workspace(fx.ws).read("judgements").column("judgement_id").to_pylist()}
+    out = {"annotators": annotators, "concurrency": concurrency, "tasks_each": tasks_each,
+           "requests": sum(len(v) for v in times.values()), "wall_s": wall, "server_cpu_s": server_cpu,
+           "errors": errors,
+           "acknowledged": len(acked), "lost": sorted(set(acked) - stored)}
+    for kind, v in times.items():
+        a = np.asarray(v) * 1000
+        out[kind] = {"n": len(v), "p50_ms": float(np.percentile(a, 50)) if len(a) else None,
+                     "p95_ms": float(np.percentile(a, 95)) if len(a) else None,
+                     "max_ms": float(a.max()) if len(a) else None}
+    return out
+
+
+def report(r: dict) -> str:
+    lines = [f"{r['annotators']} annotators, {r['concurrency']} concurrent, {r['tasks_each']} tasks each: "
+             f"{r['requests']} requests in {r['wall_s']:.1f}s ({r['requests'] / r['wall_s']:.0f} req/s); server CPU "
+             f"{1000 * r['server_cpu_s'] / max(r['requests'], 1):.1f} ms per request; load average "
+             f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores"]
+    for kind in ("start", "page", "task_fetch", "submit"):
+        k = r[kind]
+        if k["n"]:
+            lines.append(f"  {kind:<10} n={k['n']:>5}  p50 {k['p50_ms']:7.1f} ms  p95 {k['p95_ms']:7.1f} ms  "
+                         f"max {k['max_ms']:7.1f} ms")
+    lines.append(f"  errors {len(r['errors'])}{' ' + str(sorted(set(r['errors']))[:5]) if r['errors'] else ''}; "
+                 f"acknowledged answers {r['acknowledged']}, lost {len(r['lost'])}")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--annotators", type=int, default=100)
+    ap.add_argument("--concurrency", type=int, default=20)
+    ap.add_argument("--tasks-each", type=int, default=10)
+    ap.add_argument("-w", "--workspace", type=Path, help="workspace of an existing study (with --tasks)")
+    ap.add_argument("--tasks", type=Path, help="its tasks DIR")
+    args = ap.parse_args()
+    if (args.workspace is None) != (args.tasks is None):
+        ap.error("-w and --tasks go together")
+    with tempfile.TemporaryDirectory() as d:
+        fx = (StudyFixture(args.workspace, args.tasks) if args.workspace
+              else build_study(Path(d), main_batches=0, screening=True))
+        r = run_load(fx, args.annotators, args.concurrency, args.tasks_each)
+    print(report(r))
+    sys.exit(1 if r["errors"] or r["lost"] else 0)
+
+
+if __name__ == "__main__":
+    main()
