@@ -9,8 +9,10 @@ every mutation happens on its event loop, so nothing needs a lock.
 Writes go to the app's own tables, ``assignments`` and ``judgements``, through the library's
 append-only writers (``append_assignments`` / ``append_judgements``: temp file, fsync, rename, folder
 fsync). A request is answered only after its part is renamed, so an acknowledged answer survives
-``kill -9``. Writes are group-committed: the rows that arrive while one part is being written go into
-the next part together (one part per answer when requests come one at a time).
+``kill -9``. Each table has its own writer with up to four parts in flight at once (their fsyncs
+overlap); the rows that arrive while all four are being written go into the next part together (group
+commit; one part per answer when requests come one at a time). Parts are independent files and the
+latest ``updated_at`` of an assignment wins, so the order in which parts land does not matter.
 
 Tokens: an assignment's token is random (``datagen.human.new_token``, 256 bits); the table holds its
 SHA-256 only. The process remembers the tokens it issued, so ``/start`` sends a returning annotator to
@@ -52,6 +54,7 @@ from schemas.human import AssignmentRow, JudgementRow
 
 __all__ = ["QUALITIES", "Clock", "ReadOnly", "StartOutcome", "Study"]
 Clock = Callable[[], dt.datetime]
+WRITES_IN_FLIGHT = 4  # parts of one table being written at once (each an fsync; see _write_loop)
 
 MESSAGES = {
     "not_qualified": "Thank you for taking part. Your answers did not meet the qualification criteria, so no "
@@ -96,8 +99,8 @@ class Study:
         for aid, row in self.state.assignments.items():
             self._index(aid, row)
         self._pending: dict[tuple[str, str], asyncio.Future] = {}
-        self._queue: asyncio.Queue | None = None
-        self._writer: asyncio.Task | None = None
+        self._queues: dict[str, asyncio.Queue] = {}  # table -> rows waiting for its writer
+        self._writers: set[asyncio.Task] = set()
         self._loop: asyncio.AbstractEventLoop | None = None
 
     def _check_dir(self) -> None:
@@ -252,37 +255,50 @@ class Study:
 
     # -- durable writes --------------------------------------------------------------------------
     async def _write(self, table: str, row: AssignmentRow | JudgementRow) -> None:
+        """Return once ``row`` is in a renamed, fsynced part of ``table``."""
         loop = asyncio.get_running_loop()
-        if self._queue is None or self._loop is not loop:  # one writer per event loop (tests run several)
-            self._loop, self._queue = loop, asyncio.Queue()
-            self._writer = asyncio.create_task(self._write_loop(self._queue))
-        fut = asyncio.get_running_loop().create_future()
-        await self._queue.put((table, row, fut))
+        if self._loop is not loop:  # one set of writers per event loop (tests run several)
+            self._loop, self._queues = loop, {}
+        queue = self._queues.get(table)
+        if queue is None:
+            queue = self._queues[table] = asyncio.Queue()
+            self._writers.add(asyncio.create_task(self._write_loop(table, queue)))
+        fut = loop.create_future()
+        await queue.put((row, fut))
         await fut
 
-    async def _write_loop(self, queue: asyncio.Queue) -> None:
-        while True:
-            items = [await queue.get()]
-            while not queue.empty():
-                items.append(queue.get_nowait())
-            for table, write in (("assignments", append_assignments), ("judgements", append_judgements)):
-                group = [(r, f) for t, r, f in items if t == table]
-                if not group:
-                    continue
-                try:
-                    await asyncio.to_thread(write, self.ws, [r for r, _ in group], "app")
-                except Exception as e:  # noqa: BLE001 - every waiting request gets the error (a 500), none is lost silently
-                    for _, f in group:
-                        if not f.done():
-                            f.set_exception(e)
-                    continue
+    async def _write_loop(self, table: str, queue: asyncio.Queue) -> None:
+        """One table's writer: up to ``WRITES_IN_FLIGHT`` parts at once (their fsyncs overlap); the rows
+        that arrive while every slot is busy go into the next part together (group commit)."""
+        write = {"assignments": append_assignments, "judgements": append_judgements}[table]
+        slots = asyncio.Semaphore(WRITES_IN_FLIGHT)
+
+        async def flush(group: list[tuple[Any, asyncio.Future]]) -> None:
+            try:
+                await asyncio.to_thread(write, self.ws, [r for r, _ in group], "app")
+            except Exception as e:  # noqa: BLE001 - every waiting request gets the error (a 500), none is lost silently
+                for _, f in group:
+                    if not f.done():
+                        f.set_exception(e)
+            else:
                 for _, f in group:
                     if not f.done():
                         f.set_result(None)
+            finally:
+                slots.release()
+
+        while True:
+            await slots.acquire()
+            group = [await queue.get()]
+            while not queue.empty():
+                group.append(queue.get_nowait())
+            task = asyncio.create_task(flush(group))
+            self._writers.add(task)
+            task.add_done_callback(self._writers.discard)
 
     async def close(self) -> None:
-        if self._writer is not None:
-            self._writer.cancel()
+        for task in list(self._writers):
+            task.cancel()
 
 
 def _plain(row: Any) -> dict:

@@ -23,9 +23,10 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from urllib.parse import urlencode, urlsplit
 
-import httpx
 import numpy as np
+import orjson
 import psutil
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -34,43 +35,104 @@ from datagen.store import Workspace  # noqa: E402
 from tests.annotation_fixtures import Server, StudyFixture, build_study  # noqa: E402
 
 
-async def _annotator(base: str, pid: str, tasks_each: int, times: dict[str, list[float]], errors: list[str],
-                     acked: list[str], transport: httpx.AsyncHTTPTransport) -> None:
-    # One client (cookie jar) per annotator over one shared connection pool: building a client per annotator
-    # builds an SSL context each time, which would stall the load generator's event loop.
-    c = httpx.AsyncClient(base_url=base, timeout=30, follow_redirects=False, transport=transport)
+class _Connection:
+    """One annotator's keep-alive HTTP/1.1 connection and cookie jar, written on asyncio streams: the load
+    generator shares the machine with the server, and a full client (httpx) spends several times the
+    server's CPU per request, which would then be measured as server latency."""
 
-    async def timed(kind: str, method: str, url: str, **kw) -> httpx.Response | None:
+    def __init__(self, host: str, port: int):
+        self.host, self.port = host, port
+        self.cookies: dict[str, str] = {}
+        self.reader: asyncio.StreamReader | None = None
+        self.writer: asyncio.StreamWriter | None = None
+
+    async def request(self, method: str, target: str, body: bytes | None = None) -> tuple[int, dict, bytes]:
+        """(status, headers with lower-case names, body); raises OSError / IncompleteReadError on a broken
+        connection."""
+        if self.writer is None:
+            self.reader, self.writer = await asyncio.open_connection(self.host, self.port)
+        head = [f"{method} {target} HTTP/1.1", f"Host: {self.host}:{self.port}"]
+        if self.cookies:
+            head.append("Cookie: " + "; ".join(f"{k}={v}" for k, v in self.cookies.items()))
+        if body is not None:
+            head += ["Content-Type: application/json", f"Content-Length: {len(body)}"]
+        self.writer.write(("\r\n".join(head) + "\r\n\r\n").encode() + (body or b""))
+        await self.writer.drain()
+        lines = (await self.reader.readuntil(b"\r\n\r\n")).decode("latin-1").split("\r\n")
+        status = int(lines[0].split(" ", 2)[1])
+        headers: dict[str, str] = {}
+        for line in lines[1:]:
+            if not line:
+                continue
+            k, _, v = line.partition(":")
+            k, v = k.strip().lower(), v.strip()
+            if k == "set-cookie":
+                name, _, value = v.split(";", 1)[0].partition("=")
+                self.cookies[name.strip()] = value.strip()
+            headers[k] = v
+        if headers.get("transfer-encoding", "").lower() == "chunked":
+            data = b""
+            while size := int((await self.reader.readuntil(b"\r\n")).split(b";")[0], 16):
+                data += await self.reader.readexactly(size)
+                await self.reader.readexactly(2)
+            await self.reader.readuntil(b"\r\n")  # the end of the (empty) trailer
+        else:
+            data = await self.reader.readexactly(int(headers.get("content-length", "0")))
+        if headers.get("connection", "").lower() == "close":
+            await self.close()
+        return status, headers, data
+
+    async def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+            try:
+                await self.writer.wait_closed()
+            except OSError:
+                pass
+            self.writer = self.reader = None
+
+
+async def _annotator(host: str, port: int, pid: str, tasks_each: int, times: dict[str, list[float]],
+                     errors: list[str], acked: list[str]) -> None:
+    c = _Connection(host, port)
+
+    async def timed(kind: str, method: str, target: str, body: dict | None = None) -> tuple[dict, bytes] | None:
         t0 = time.perf_counter()
         try:
-            r = await c.request(method, url, **kw)
-        except httpx.HTTPError as e:
+            status, headers, data = await c.request(method, target, None if body is None else orjson.dumps(body))
+        except (OSError, asyncio.IncompleteReadError, ValueError) as e:
             errors.append(f"{kind}: {type(e).__name__}")
+            await c.close()
             return None
         times[kind].append(time.perf_counter() - t0)
-        if r.status_code >= 400 or (kind == "start" and r.status_code != 302):
-            errors.append(f"{kind}: HTTP {r.status_code}")
+        if status >= 400 or (kind == "start" and status != 302):
+            errors.append(f"{kind}: HTTP {status}")
             return None
-        return r
+        return headers, data
 
-    r = await timed("start", "GET", "/start", params={"PROLIFIC_PID": pid, "STUDY_ID": "load", "SESSION_ID": pid})
-    if r is None:
-        return
-    token = r.headers["location"].rsplit("/", 1)[1]
-    if await timed("page", "GET", f"/a/{token}") is None:
-        return
-    for i in range(tasks_each):
-        r = await timed("task_fetch", "GET", f"/api/a/{token}/tasks/{i}")
+    try:
+        r = await timed("start", "GET", "/start?" + urlencode({"PROLIFIC_PID": pid, "STUDY_ID": "load",
+                                                                 "SESSION_ID": pid}))
         if r is None:
             return
-        t = r.json()
-        r = await timed("submit", "POST", f"/api/a/{token}/tasks/{i}",
-                        json={"choice": t["letters"][i % len(t["letters"])], "quality": "acceptable"})
-        if r is None:
+        token = r[0]["location"].rsplit("/", 1)[1]
+        if await timed("page", "GET", f"/a/{token}") is None:
             return
-        acked.append(r.json()["judgement_id"])
-        if r.json()["done"]:
-            return
+        for i in range(tasks_each):
+            r = await timed("task_fetch", "GET", f"/api/a/{token}/tasks/{i}")
+            if r is None:
+                return
+            t = orjson.loads(r[1])
+            r = await timed("submit", "POST", f"/api/a/{token}/tasks/{i}",
+                            {"choice": t["letters"][i % len(t["letters"])], "quality": "acceptable"})
+            if r is None:
+                return
+            s = orjson.loads(r[1])
+            acked.append(s["judgement_id"])
+            if s["done"]:
+                return
+    finally:
+        await c.close()
 
 
 async def _run(base: str, annotators: int, concurrency: int,
@@ -79,15 +141,14 @@ async def _run(base: str, annotators: int, concurrency: int,
     errors: list[str] = []
     acked: list[str] = []
     gate = asyncio.Semaphore(concurrency)
-    transport = httpx.AsyncHTTPTransport(limits=httpx.Limits(max_connections=concurrency))
+    url = urlsplit(base)
 
     async def one(k: int) -> None:
         async with gate:
-            await _annotator(base, f"load-{k:05d}", tasks_each, times, errors, acked, transport)
+            await _annotator(url.hostname, url.port, f"load-{k:05d}", tasks_each, times, errors, acked)
 
     t0 = time.perf_counter()
-    async with transport:
-        await asyncio.gather(*(one(k) for k in range(annotators)))
+    await asyncio.gather(*(one(k) for k in range(annotators)))
     return times, errors, acked, time.perf_counter() - t0
 
 
@@ -96,12 +157,13 @@ def run_load(fx: StudyFixture, annotators: int = 100, concurrency: int = 20, tas
     """Serve ``fx`` in a subprocess, run the load, stop the server; the figures as a dict."""
     with Server(fx, env=env) as server:
         proc = psutil.Process(server.proc.pid)
-        cpu0 = sum(proc.cpu_times()[:2])
+        cpu0, client0 = sum(proc.cpu_times()[:2]), time.process_time()
         times, errors, acked, wall = asyncio.run(_run(server.url, annotators, concurrency, tasks_each))
-        server_cpu = sum(proc.cpu_times()[:2]) - cpu0
+        server_cpu, client_cpu = sum(proc.cpu_times()[:2]) - cpu0, time.process_time() - client0
     stored = {j for j in Workspace(fx.ws).read("judgements").column("judgement_id").to_pylist()}
     out = {"annotators": annotators, "concurrency": concurrency, "tasks_each": tasks_each,
            "requests": sum(len(v) for v in times.values()), "wall_s": wall, "server_cpu_s": server_cpu,
+           "client_cpu_s": client_cpu,
            "errors": errors,
            "acknowledged": len(acked), "lost": sorted(set(acked) - stored)}
     for kind, v in times.items():
@@ -115,7 +177,8 @@ def run_load(fx: StudyFixture, annotators: int = 100, concurrency: int = 20, tas
 def report(r: dict) -> str:
     lines = [f"{r['annotators']} annotators, {r['concurrency']} concurrent, {r['tasks_each']} tasks each: "
              f"{r['requests']} requests in {r['wall_s']:.1f}s ({r['requests'] / r['wall_s']:.0f} req/s); server CPU "
-             f"{1000 * r['server_cpu_s'] / max(r['requests'], 1):.1f} ms per request; load average "
+             f"{1000 * r['server_cpu_s'] / max(r['requests'], 1):.1f} ms per request (load generator "
+             f"{1000 * r['client_cpu_s'] / max(r['requests'], 1):.1f} ms); load average "
              f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores"]
     for kind in ("start", "page", "task_fetch", "submit"):
         k = r[kind]
