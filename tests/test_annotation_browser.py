@@ -62,6 +62,10 @@ def _do_batch_by_keyboard(page, truth, answer, shots: Path | None = None) -> int
         for k in _keys(answer(truth[t["task_id"]]), t["letters"]):
             page.keyboard.press(k)
         assert page.is_enabled("#submit")
+        # at 1280x800 the whole task fits: no sideways scrolling, the submit button on screen
+        assert page.evaluate("document.documentElement.scrollWidth") <= 1280
+        box = page.locator("#submit").bounding_box()
+        assert box is not None and box["y"] + box["height"] <= 800, box
         if shots is not None and n == 0:
             page.wait_for_load_state("networkidle")
             page.screenshot(path=str(shots / f"task-{t['task_id'].replace(':', '_')}.png"), full_page=True)
