@@ -96,6 +96,7 @@ class Study:
         self._hash_of: dict[str, str] = {}  # assignment_id -> its latest token hash
         self.by_annotator: dict[str, list[str]] = {}
         self._issued: dict[str, str] = {}  # assignment_id -> its token, for this process's lifetime
+        self._start_locks: dict[str, list] = {}  # annotator_id -> [lock held while its /start runs, callers]
         for aid, row in self.state.assignments.items():
             self._index(aid, row)
         self._pending: dict[tuple[str, str], asyncio.Future] = {}
@@ -186,6 +187,22 @@ class Study:
 
     # -- the flow --------------------------------------------------------------------------------
     async def start(self, annotator_id: str, external_ids: dict[str, str]) -> StartOutcome:
+        """Send ``annotator_id`` to its open assignment or a new one (the library's ``next_batch``), or say why
+        not. One call per annotator at a time (a link opened in several tabs at once gets one assignment);
+        a new assignment holds its batch in the live state before its row is written, so annotators
+        starting at the same moment never get the same batch. The token is returned only once the row is
+        on disk."""
+        entry = self._start_locks.setdefault(annotator_id, [asyncio.Lock(), 0])
+        entry[1] += 1  # callers holding or waiting for this lock; the last one out drops it
+        try:
+            async with entry[0]:
+                return await self._start(annotator_id, external_ids)
+        finally:
+            entry[1] -= 1
+            if entry[1] == 0:
+                del self._start_locks[annotator_id]
+
+    async def _start(self, annotator_id: str, external_ids: dict[str, str]) -> StartOutcome:
         now = self.clock()
         nb = self.state.next_batch(annotator_id, now)
         if nb.assignment_id is not None:  # resume the open assignment
@@ -208,8 +225,14 @@ class Study:
                             state="active", token_hash=hash_token(token), created_at=now, updated_at=now,
                             expires_at=now + dt.timedelta(minutes=self.cfg.expiry_minutes),
                             external_ids=external_ids)
-        await self._write("assignments", row)
-        self._add_assignment(row.model_dump())
+        held = row.model_dump()
+        self._add_assignment(held)  # holds the batch while the row is written
+        try:
+            await self._write("assignments", row)
+        except BaseException:
+            # not written: free the batch again (in memory only; the token was never given out)
+            self.state.add_assignment({**held, "state": "released", "updated_at": _after(now, held)})
+            raise
         self._issued[row.assignment_id] = token
         return StartOutcome(token=token)
 

@@ -4,12 +4,14 @@ and a tasks DIR the app refuses."""
 
 from __future__ import annotations
 
+import asyncio
 import datetime as dt
 import json
 import logging
 import subprocess
 import sys
 
+import httpx
 import pytest
 
 pytest.importorskip("fastapi", reason="the annotation extra (fastapi, uvicorn) is not installed")
@@ -90,6 +92,32 @@ def test_a_completed_assignment_is_read_only_and_the_gold_rule_applies_live(tmp_
     assert len(Workspace(fx.ws).read("judgements")) == 12
     states = Workspace(fx.ws).read("assignments").to_pylist()
     assert sorted(r["state"] for r in states) == ["active", "active", "completed", "completed"]
+
+
+def test_simultaneous_starts_never_hand_out_one_batch_twice(tmp_path):
+    """A study's launch: many annotators open the link at the same moment, one of them in three tabs."""
+    fx = build_study(tmp_path, main_batches=6, main_tasks=3, main_gold=1, screening=False)
+    app = create_app(fx.ws, fx.tasks_dir)
+    pids = [f"burst-{k}" for k in range(5)] + ["burst-0", "burst-0"]
+
+    async def burst() -> list[httpx.Response]:
+        transport = httpx.ASGITransport(app=app)
+        clients = [httpx.AsyncClient(transport=transport, base_url="http://t") for _ in pids]
+        try:
+            starts = [c.get("/start", params={"PROLIFIC_PID": p}) for c, p in zip(clients, pids, strict=True)]
+            return await asyncio.gather(*starts)
+        finally:
+            for c in clients:
+                await c.aclose()
+            await app.state.study.close()
+
+    responses = asyncio.run(burst())
+    assert [r.status_code for r in responses] == [302] * len(pids)
+    tokens = [r.headers["location"] for r in responses]
+    assert tokens[0] == tokens[5] == tokens[6] and len(set(tokens)) == 5  # the three tabs share one assignment
+    rows = Workspace(fx.ws).read("assignments").to_pylist()
+    assert len(rows) == 5 and len({r["annotator_id"] for r in rows}) == 5
+    assert len({r["batch_id"] for r in rows}) == 5  # no batch given to two annotators
 
 
 def test_admin_pages_need_the_token(tmp_path):
