@@ -1,6 +1,7 @@
 """Loopback load test of the annotation web app: simulated annotators against `datagen serve-annotation`.
 
     .venv/bin/python benchmarks/bench_annotation.py --annotators 100 --concurrency 20 --tasks-each 10
+    .venv/bin/python benchmarks/bench_annotation.py --main-batches 100 # each annotator its own main batch
     .venv/bin/python benchmarks/bench_annotation.py -w WS --tasks DIR      # a study `datagen tasks build` wrote
 
 Starts the server in a subprocess on a free loopback port (one uvicorn process, as in production), then
@@ -195,6 +196,9 @@ def main() -> None:
     ap.add_argument("--annotators", type=int, default=100)
     ap.add_argument("--concurrency", type=int, default=20)
     ap.add_argument("--tasks-each", type=int, default=10)
+    ap.add_argument("--main-batches", type=int, default=0,
+                    help="synthetic study without screening: this many main batches of --tasks-each tasks, one per "
+                         "annotator (exercises the batch assignment); 0: one screening batch that everyone gets")
     ap.add_argument("-w", "--workspace", type=Path, help="workspace of an existing study (with --tasks)")
     ap.add_argument("--tasks", type=Path, help="its tasks DIR")
     args = ap.parse_args()
@@ -202,6 +206,8 @@ def main() -> None:
         ap.error("-w and --tasks go together")
     with tempfile.TemporaryDirectory() as d:
         fx = (StudyFixture(args.workspace, args.tasks) if args.workspace
+              else build_study(Path(d), main_batches=args.main_batches, main_tasks=args.tasks_each,
+                               main_gold=min(2, args.tasks_each), screening=False) if args.main_batches
               else build_study(Path(d), main_batches=0, screening=True))
         r = run_load(fx, args.annotators, args.concurrency, args.tasks_each)
     print(report(r))
