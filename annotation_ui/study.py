@@ -1,6 +1,7 @@
 """The live state of an annotation study and its durable writes; the rules are the library's.
 
-The state is :class:`datagen.human.HumanState` (tasks, batches, the latest row of every assignment, the
+The state is :class:`datagen.human.HumanState` (here :class:`annotation_ui.live_state.LiveState`, the same
+with its reviews memoized: tasks, batches, the latest row of every assignment, the
 first judgement of every task), read from the workspace at start-up (``read_state``) and kept current
 as rows are written; the screening, gold and reassignment rules are its methods, so the app and
 ``datagen tasks ingest`` apply the same ones. One process serves a study (uvicorn, one worker) and
@@ -36,6 +37,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from annotation_ui.live_state import LiveState
 from annotation_ui.tasks_dir import BatchManifest, TasksDir, TasksDirError
 from datagen.config import Config
 from datagen.human import (
@@ -90,7 +92,8 @@ class Study:
         self.secret = _load_secret(ws.root / "annotation" / "secret")
         for name in ("assignments", "judgements"):
             ws.ensure_table(name)
-        self.state = read_state(ws)
+        self.state = LiveState.of(read_state(ws))  # the library's state, its reviews memoized
+        self.state.final_reviews()  # computes every review once now, not during the first /start
         self._check_dir()
         self.by_token_hash: dict[str, str] = {}  # the latest token hash of each assignment -> assignment_id
         self._hash_of: dict[str, str] = {}  # assignment_id -> its latest token hash

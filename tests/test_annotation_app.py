@@ -120,6 +120,52 @@ def test_simultaneous_starts_never_hand_out_one_batch_twice(tmp_path):
     assert len({r["batch_id"] for r in rows}) == 5  # no batch given to two annotators
 
 
+def test_the_memoized_live_state_answers_as_the_library_does(tmp_path):
+    """LiveState (reviews memoized) against a HumanState read afresh from the tables, after a study in which
+    annotators pass and fail screening, keep and lose main batches, and one batch is still open."""
+    from annotation_ui.live_state import LiveState
+    from datagen.human import read_state
+
+    fx = build_study(tmp_path, main_batches=4, main_tasks=4, main_gold=2)
+    clock = Clock()
+    app = create_app(fx.ws, fx.tasks_dir, clock=clock)
+    live = app.state.study.state
+    assert isinstance(live, LiveState)
+    with TestClient(app) as c:
+        plan = [("m-good", good_answer, good_answer), ("m-careless", good_answer, bad_answer),
+                ("m-bad", bad_answer, None), ("m-good2", good_answer, good_answer)]
+        for pid, screening, main in plan:
+            c.cookies.clear()
+            _answer_all(c, _start(c, pid), fx.truth, answer=screening)
+            if main is not None:
+                _answer_all(c, _start(c, pid), fx.truth, answer=main)
+                live.next_batch(pid, clock.now)  # asked (and memoized) between the writes, as /start does
+        c.cookies.clear()
+        token = _start(c, "m-open")
+        first = c.get(f"/api/a/{token}/tasks/0").json()["task_id"]
+        assert c.post(f"/api/a/{token}/tasks/0", json=good_answer(fx.truth[first])).status_code == 200
+    fresh = read_state(Workspace(fx.ws))
+    ids = [p for p, *_ in plan] + ["m-open", "m-new"]
+    assert [live.next_batch(a, clock.now) for a in ids] == [fresh.next_batch(a, clock.now) for a in ids]
+    assert [live.annotator_status(a) for a in ids] == [fresh.annotator_status(a) for a in ids]
+    assert [r.__dict__ for r in live.final_reviews()] == [r.__dict__ for r in fresh.final_reviews()]
+    assert live.pass_rates() == fresh.pass_rates()
+    verdicts = {str(r.verdict) for r in fresh.final_reviews()}
+    assert {"qualified", "not_qualified", "accepted", "discarded"} <= verdicts  # every path was taken
+    # a judgement alone (no assignments row after it) that completes an assignment changes its review
+    aid = next(a for a, row in live.assignments.items() if row["annotator_id"] == "m-open")
+    assert live.review(aid) is None
+    batch = next(b for b in fx.batches.values() if b["kind"] == "screening")
+    rest = [{"judgement_id": f"j-extra-{k}", "assignment_id": aid, "task_id": tid, "annotator_id": "m-open",
+             "submitted_at": clock.now, **good_answer(fx.truth[tid])}
+            for k, tid in enumerate(batch["task_ids"]) if tid not in live.judgements[aid]]
+    for j in rest:
+        live.add_judgement(j)
+    fresh = read_state(Workspace(fx.ws), extra_judgements=rest)
+    assert live.review(aid) is not None and live.review(aid).__dict__ == fresh.review(aid).__dict__
+    assert live.annotator_status("m-open") == fresh.annotator_status("m-open") == "qualified"
+
+
 def test_admin_pages_need_the_token(tmp_path):
     fx = build_study(tmp_path, main_batches=1, screening=False)
     with TestClient(create_app(fx.ws, fx.tasks_dir, overrides=["annotation.admin_token=" + ADMIN])) as c:
