@@ -388,7 +388,7 @@ def admin_tables(study: Study) -> dict:
     for annotator in sorted(study.by_annotator):
         counts = rates.get(annotator, {})
         main = counts.get("accepted", 0) + counts.get("discarded", 0)
-        annotators.append({"annotator_id": annotator, "screening": study.state.annotator_status(annotator, reviews),
+        annotators.append({"annotator_id": annotator, "screening": study.state.annotator_status(annotator),
                            "main_completed": main, "main_kept": counts.get("accepted", 0),
                            "pass_rate": round(counts.get("accepted", 0) / main, 3) if main else None,
                            "answers": sum(len(study.answers(a)) for a in study.by_annotator[annotator])})
