@@ -52,9 +52,15 @@ def test_batches_and_tasks(built):
     batches = sorted(read_rows(ws, "task_batches"), key=lambda b: b["position"])
     main = [b for b in batches if b["kind"] == "main"]
     assert len(main) == len(rep["batches"]) >= 2
-    assert all(b["n_tasks"] == 12 and b["n_gold"] == 2 for b in main[:-1])
-    assert main[-1]["n_gold"] == 2 and 3 <= main[-1]["n_tasks"] <= 12
+    assert all(b["n_gold"] == 2 for b in main)
+    # batches never mix splits; within a split every batch is full (10 + 2) but the last
+    assert {b["split"] for b in main} == set(SPLITS.split(","))
+    for sp in SPLITS.split(","):
+        sizes = [b["n_tasks"] for b in main if b["split"] == sp]
+        assert sizes[:-1] == [12] * (len(sizes) - 1) and 3 <= sizes[-1] <= 12, (sp, sizes)
     tasks = read_rows(ws, "tasks")
+    by_batch = {b["batch_id"]: b["split"] for b in main}
+    assert all(t["split"] == by_batch[t["batch_id"]] for t in tasks if t["role"] in ("regular", "gold"))
     regular = [t for t in tasks if t["role"] == "regular"]
     # one task per annotation of the splits with a candidate after cap (all filters passed)
     expect = {r["annotation_id"] for r in ws.query(f"""
@@ -211,3 +217,24 @@ def test_export_carries_provenance_and_training_filters_on_it(built, tmp_path):
     assert item["selection_method"].shape == item["category_ids"].shape
     with pytest.raises(ValueError, match="unknown selection methods"):
         Omni3DExportDataset(tmp_path / "e", "all", load_depth=False, selection_methods=("humans",))
+
+
+def test_default_batches_are_50_plus_5_and_keep_images_together():
+    """The paper's batch: 50 regular tasks + 5 gold (the [tasks] defaults); packing keeps every batch full
+    but the last, and an image's annotations in one batch whenever they fit in the room left."""
+    import numpy as np
+
+    from datagen.human.build import TasksConfig, _pack
+
+    cfg = TasksConfig()
+    assert (cfg.batch_size, cfg.gold, cfg.gold_fail_limit, cfg.screening_bad, cfg.screening_best) == (50, 5, 2, 3, 7)
+    rng = np.random.default_rng(0)
+    images = [(f"img{i}", [f"a{i}-{k}" for k in range(int(rng.integers(1, 13)))]) for i in range(40)]
+    bins = _pack(images, cfg.batch_size)
+    n = sum(len(a) for _, a in images)
+    assert [len(b) for b in bins] == [50] * (n // 50) + ([n % 50] if n % 50 else [])
+    assert sorted(x for b in bins for x in b) == sorted(x for _, a in images for x in a)
+    where = {x: i for i, b in enumerate(bins) for x in b}
+    split = [i for i, a in images if len({where[x] for x in a}) > 1]
+    assert all(len({where[x] for x in a}) <= 2 for _, a in images)
+    assert len(split) <= len(bins)  # at most one image split per batch boundary
