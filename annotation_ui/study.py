@@ -103,9 +103,8 @@ class Study:
         for aid, row in self.state.assignments.items():
             self._index(aid, row)
         self._pending: dict[tuple[str, str], asyncio.Future] = {}
-        self._queues: dict[str, asyncio.Queue] = {}  # table -> rows waiting for its writer
+        self._queues: dict[tuple[asyncio.AbstractEventLoop, str], asyncio.Queue] = {}  # rows waiting for a writer
         self._writers: set[asyncio.Task] = set()
-        self._loop: asyncio.AbstractEventLoop | None = None
 
     def _check_dir(self) -> None:
         """Every batch and task DIR serves must be this workspace's, with the same letters."""
@@ -283,11 +282,10 @@ class Study:
     async def _write(self, table: str, row: AssignmentRow | JudgementRow) -> None:
         """Return once ``row`` is in a renamed, fsynced part of ``table``."""
         loop = asyncio.get_running_loop()
-        if self._loop is not loop:  # one set of writers per event loop (tests run several)
-            self._loop, self._queues = loop, {}
-        queue = self._queues.get(table)
+        key = (loop, table)  # one writer per table and event loop (a server has one loop; tests run several)
+        queue = self._queues.get(key)
         if queue is None:
-            queue = self._queues[table] = asyncio.Queue()
+            queue = self._queues[key] = asyncio.Queue()
             self._writers.add(asyncio.create_task(self._write_loop(table, queue)))
         fut = loop.create_future()
         await queue.put((row, fut))
@@ -323,8 +321,14 @@ class Study:
             task.add_done_callback(self._writers.discard)
 
     async def close(self) -> None:
+        """Stop this event loop's writers (uvicorn closes the app after the last request is answered)."""
+        loop = asyncio.get_running_loop()
         for task in list(self._writers):
-            task.cancel()
+            if task.get_loop() is loop:
+                task.cancel()
+                self._writers.discard(task)
+        for key in [k for k in self._queues if k[0] is loop]:
+            del self._queues[key]
 
 
 def _plain(row: Any) -> dict:
