@@ -22,7 +22,7 @@ ALLOWED: dict[str, tuple[str, ...]] = {
     "stages": ("datagen", "schemas"),
     "annotation_ui": ("datagen", "schemas"),
     "training": ("schemas", "datagen.geometry", "datagen.evaluation"),
-    "benchmarks": ("datagen", "schemas", "training"),  # the library, never stages/
+    "benchmarks": ("datagen", "schemas", "training", "annotation_ui"),  # the library and the web app, never stages/
 }
 
 
