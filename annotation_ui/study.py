@@ -5,7 +5,8 @@ with its reviews memoized: tasks, batches, the latest row of every assignment, t
 first judgement of every task), read from the workspace at start-up (``read_state``) and kept current
 as rows are written; the screening, gold and reassignment rules are its methods, so the app and
 ``datagen tasks ingest`` apply the same ones. One process serves a study (uvicorn, one worker) and
-every mutation happens on its event loop, so nothing needs a lock.
+every mutation happens on its event loop, so the state needs no thread lock (``/start`` holds a
+per-annotator asyncio lock across its write; see :meth:`Study.start`).
 
 Writes go to the app's own tables, ``assignments`` and ``judgements``, through the library's
 append-only writers (``append_assignments`` / ``append_judgements``: temp file, fsync, rename, folder
