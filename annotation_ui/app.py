@@ -333,7 +333,7 @@ def _json(body: dict, status: int = 200) -> Response:
 
 
 def _index(text: str) -> int | None:
-    return int(text) if text.isdigit() and len(text) < 6 else None
+    return int(text) if text.isascii() and text.isdigit() and len(text) < 6 else None  # "²".isdigit() too
 
 
 def _answer_problem(body: object) -> str | None:

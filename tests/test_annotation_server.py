@@ -54,6 +54,8 @@ def test_unknown_tampered_and_foreign_tokens_get_one_404(server, study):
     pages.append(nocookie)
     pages.append(a.get("/a/not-a-token/done"))
     apis.append(a.get(f"/api/a/{ta}/tasks/999"))
+    apis.append(a.get(f"/api/a/{ta}/tasks/%C2%B2"))  # "²": a digit to str.isdigit, not to int()
+    apis.append(a.post(f"/api/a/{ta}/tasks/-1", json={"choice": None, "quality": "acceptable"}))
     assert {r.status_code for r in pages + apis} == {404}
     assert len({r.content for r in pages}) == 1 and len({r.content for r in apis}) == 1  # nothing tells them apart
     assert not [j for j in _judgements(study) if j["annotator_id"] in ("tok-a", "tok-b")]
