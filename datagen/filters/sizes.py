@@ -98,8 +98,11 @@ def size_filters_sql(cfg: SizesConfig, priors: str = "_priors") -> str:
     ``priors`` names a relation with one effective prior per category_id. The shape is chosen for
     20M-row tables: box dimensions and rotations are reduced to five scalars while scanning (so
     the joins carry no nested lists), per-category bounds and tolerances are formatted once in the
-    small priors relation, and each candidate's rows come from a cross join with the pass numbers
-    (cheaper than unnesting a list of structs); reasons are formatted for failures only.
+    small priors relation, the annotation -> prior lookup is materialised once, and each candidate's
+    rows come from unnesting its list of pass numbers ([0, 1] or [0, 1, 2]: cheaper than unnesting a
+    list of structs, and unlike a cross join with a join condition, which DuckDB runs as a blockwise
+    nested-loop join, it keeps both threads busy: ~30% less wall time at 5M candidates); reasons are
+    formatted for failures only.
     """
     gen_filter = f"WHERE list_contains({sql_list(cfg.generators)}, generator)" if cfg.generators else ""
     fine = sql_list([s.lower() for s in cfg.fine_grained_sources])
@@ -117,7 +120,9 @@ WITH p AS (
 pb AS (
   SELECT *, printf('<= %g', tol_n) AS bound_n, printf('<= %g', tol_f) AS bound_f FROM p
 ),
-ap AS (
+-- MATERIALIZED: resolved per annotation once (4M rows at 20M candidates); left inline, the optimizer
+-- joins every candidate with the priors twice (by category_id, then by pid), ~25% of the query.
+ap AS MATERIALIZED (
   SELECT a.annotation_id, pb.pid, list_contains({fine}, lower(CAST(a.source AS VARCHAR))) AS fine
   FROM annotations a JOIN pb USING (category_id)
 ),
@@ -179,8 +184,7 @@ SELECT CAST(candidate_id AS VARCHAR) AS candidate_id, CAST(annotation_id AS VARC
        CASE k.i WHEN 0 THEN bound_abs WHEN 1 THEN bound_dw ELSE '{bound_prop}' END AS bound,
        CASE k.i WHEN 0 THEN ok_abs WHEN 1 THEN ok_dw ELSE ok_prop END AS passed,
        CAST(CASE k.i WHEN 0 THEN why_abs WHEN 1 THEN why_dw ELSE why_prop END AS VARCHAR) AS reason
-FROM v, (VALUES (0), (1), (2)) AS k(i)
-WHERE k.i < 2 OR NOT no_prop
+FROM v, unnest(CASE WHEN no_prop THEN [0, 1] ELSE [0, 1, 2] END) AS k(i)
 """
 
 
