@@ -98,8 +98,8 @@ def size_filters_sql(cfg: SizesConfig, priors: str = "_priors") -> str:
     ``priors`` names a relation with one effective prior per category_id. The shape is chosen for
     20M-row tables: box dimensions and rotations are reduced to five scalars while scanning (so
     the joins carry no nested lists), per-category bounds and tolerances are formatted once in the
-    small priors relation, the annotation -> prior lookup is materialised once, and each candidate's
-    rows come from unnesting its list of pass numbers ([0, 1] or [0, 1, 2]: cheaper than unnesting a
+    small priors relation, each annotation's prior is looked up once (one join per candidate), and
+    each candidate's rows come from unnesting its list of pass numbers ([0, 1] or [0, 1, 2]: cheaper than unnesting a
     list of structs, and unlike a cross join with a join condition, which DuckDB runs as a blockwise
     nested-loop join, it keeps both threads busy: ~30% less wall time at 5M candidates); reasons are
     formatted for failures only.
@@ -120,10 +120,11 @@ WITH p AS (
 pb AS (
   SELECT *, printf('<= %g', tol_n) AS bound_n, printf('<= %g', tol_f) AS bound_f FROM p
 ),
--- MATERIALIZED: resolved per annotation once (4M rows at 20M candidates); left inline, the optimizer
--- joins every candidate with the priors twice (by category_id, then by pid), ~25% of the query.
+-- Each annotation with its whole prior, MATERIALIZED (4M rows at 20M candidates), so every candidate
+-- takes one hash join; left inline, the optimizer joined every candidate with the priors twice more
+-- (by category_id, then by pid), ~25% of the query.
 ap AS MATERIALIZED (
-  SELECT a.annotation_id, pb.pid, list_contains({fine}, lower(CAST(a.source AS VARCHAR))) AS fine
+  SELECT a.annotation_id, pb.*, list_contains({fine}, lower(CAST(a.source AS VARCHAR))) AS fine
   FROM annotations a JOIN pb USING (category_id)
 ),
 c AS (
@@ -138,18 +139,18 @@ c AS (
         FROM {cfg.table} {gen_filter})
 ),
 g AS (
-  SELECT c.candidate_id, c.annotation_id, c.image_id, c.s_ax, c.m_ax, c.l_ax, c.ext_z, c.ext_x, ap.fine,
+  SELECT c.candidate_id, c.annotation_id, c.image_id, c.s_ax, c.m_ax, c.l_ax, c.ext_z, c.ext_x, p.fine,
          p.category_id, p.shortest_min, p.shortest_max, p.middle_min, p.middle_max, p.longest_min, p.longest_max,
          p.is_flat, p.is_elongated, p.max_depth_width_ratio, p.size_class, p.bound_dw,
-         CASE WHEN ap.fine THEN p.tol_f ELSE p.tol_n END AS tol,
-         CASE WHEN ap.fine THEN p.bound_f ELSE p.bound_n END AS bound_abs,
+         CASE WHEN p.fine THEN p.tol_f ELSE p.tol_n END AS tol,
+         CASE WHEN p.fine THEN p.bound_f ELSE p.bound_n END AS bound_abs,
          CASE WHEN NOT p.is_flat AND NOT p.is_elongated THEN {_dev('c.s_ax', 'p.shortest_min', 'p.shortest_max')}
          END AS f_s,
          {_dev('c.m_ax', 'p.middle_min', 'p.middle_max')} AS f_m,
          CASE WHEN NOT p.is_elongated THEN {_dev('c.l_ax', 'p.longest_min', 'p.longest_max')} END AS f_l,
          c.ext_z / greatest(c.ext_x, 1e-12) AS dw,
          c.s_ax / greatest(c.m_ax, 1e-12) AS prop
-  FROM c JOIN ap USING (annotation_id) JOIN pb AS p USING (pid)
+  FROM c JOIN ap AS p USING (annotation_id)
 ),
 h AS (
   SELECT *, greatest(f_s, f_m, f_l) AS dev,
