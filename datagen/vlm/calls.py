@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 import httpx
 import numpy as np
 
+from datagen.engine.contract import TableOutcome
 from datagen.engine.records import write_table_errors
 from datagen.models.llm_client import ChatRequest, ChatResult, LLMClient, image_part, text_part
 from datagen.models.llm_config import LLMEndpointConfig
@@ -47,6 +48,16 @@ class CallReport:
     failed: int = 0
     retries: int = 0
     errors: list[ErrorRow] = field(default_factory=list)
+
+    def add(self, other: CallReport) -> CallReport:
+        """Add ``other``'s counts and errors to this report (in place); returns it."""
+        self.requested += other.requested
+        self.sent += other.sent
+        self.from_cache += other.from_cache
+        self.failed += other.failed
+        self.retries += other.retries
+        self.errors += other.errors
+        return self
 
     def line(self) -> str:
         return (f"{self.requested} VLM requests: {self.from_cache} from the cache, {self.sent} sent, "
@@ -95,3 +106,12 @@ def run_requests(ws: Workspace, stage: str, ep: LLMEndpointConfig, requests: lis
 def record_errors(ws: Workspace, stage: str, rep: CallReport, extra: list[ErrorRow] | None = None) -> None:
     """Write the stage's ``errors`` part (replacing its previous one)."""
     write_table_errors(ws, stage, rep.errors + list(extra or []))
+
+
+def skipped(ws: Workspace, stage: str, parts: dict[str, str], why: str) -> TableOutcome:
+    """A VLM stage left without its model: remove the stage's parts (``{table: part}``; its verdicts
+    would no longer match the config), clear its error rows and say why."""
+    for table, part in parts.items():
+        ws.remove_parts(table, part)
+    record_errors(ws, stage, CallReport())
+    return TableOutcome(rows=0, summary={"skipped": why, "lines": [why]}, message=why)

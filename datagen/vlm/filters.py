@@ -29,7 +29,7 @@ from datagen.engine.contract import TableOutcome
 from datagen.prompts import load as load_prompt
 from datagen.render.show import ShowError
 from datagen.store import Workspace
-from datagen.vlm.calls import CallReport, image_request, record_errors, run_requests
+from datagen.vlm.calls import CallReport, image_request, record_errors, run_requests, skipped
 from datagen.vlm.config import NOT_CONFIGURED, CompositeConfig, DepictedConfig, endpoint
 from datagen.vlm.crops import box_crop, image_rgb, iter_image_batches, whole_image
 from datagen.vlm.seams import precheck
@@ -48,14 +48,6 @@ class DepictedReply(BaseModel):
 class CompositeReply(BaseModel):
     composite: bool = Field(description="true when the image is made of several sub-images")
     confidence: float = Field(ge=0.0, le=1.0)
-
-
-def skipped(ws: Workspace, stage: str, parts: dict[str, str], why: str) -> TableOutcome:
-    """Remove the stage's parts (its verdicts would no longer match the config) and say why."""
-    for table, part in parts.items():
-        ws.remove_parts(table, part)
-    record_errors(ws, stage, CallReport())
-    return TableOutcome(rows=0, summary={"skipped": why, "lines": [why]}, message=why)
 
 
 def _write(ws: Workspace, part: str, results: list[FilterResultRow], replies: list[VlmReplyRow]) -> None:
@@ -82,7 +74,7 @@ def run_depicted(ws: Workspace, config: Config) -> TableOutcome:
     results: list[FilterResultRow] = []
     replies: list[VlmReplyRow] = []
     bad: list[ErrorRow] = []
-    total = None
+    total = CallReport()
     for batch in iter_image_batches(rows):
         requests, keys = [], []
         for group in batch:
@@ -103,7 +95,7 @@ def run_depicted(ws: Workspace, config: Config) -> TableOutcome:
                                               crop, DepictedReply))
                 keys.append(r)
         res, rep = run_requests(ws, "depicted", ep, requests)
-        total = rep if total is None else _merge(total, rep)
+        total.add(rep)
         for r, out in zip(keys, res, strict=True):
             if not out.ok or out.value is None:
                 continue
@@ -116,7 +108,6 @@ def run_depicted(ws: Workspace, config: Config) -> TableOutcome:
             replies.append(VlmReplyRow(stage="depicted", key=r["annotation_id"], image_id=r["image_id"],
                                        model=ep.model, prompt_version=version, reply=out.content or "",
                                        cached=out.cached))
-    total = total or CallReport()
     _write(ws, DEPICTED_PART, results, replies)
     record_errors(ws, "depicted", total, bad)
     n_fail = sum(not r.passed for r in results)
@@ -124,16 +115,6 @@ def run_depicted(ws: Workspace, config: Config) -> TableOutcome:
              + total.line()]
     return TableOutcome(rows=len(results), errors=len(total.errors) + len(bad),
                         summary={"depicted": n_fail, "lines": lines})
-
-
-def _merge(a: CallReport, b: CallReport) -> CallReport:
-    a.requested += b.requested
-    a.sent += b.sent
-    a.from_cache += b.from_cache
-    a.failed += b.failed
-    a.retries += b.retries
-    a.errors += b.errors
-    return a
 
 
 COMPOSITE_SQL = """
@@ -182,7 +163,7 @@ def run_composite(ws: Workspace, config: Config) -> TableOutcome:
             requests.append(image_request(image_id, prompt, small, CompositeReply))
             groups.append(group)
         res, rep = run_requests(ws, "composite", ep, requests)
-        total = _merge(total, rep)
+        total.add(rep)
         for group, out in zip(groups, res, strict=True):
             if not out.ok or out.value is None:
                 continue

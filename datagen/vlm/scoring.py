@@ -29,7 +29,7 @@ from datagen.render.show import ShowError
 from datagen.selection import SelectConfig, priority_order_sql
 from datagen.sqltext import sql_list
 from datagen.store import Workspace
-from datagen.vlm.calls import CallReport, image_request, record_errors, run_requests
+from datagen.vlm.calls import CallReport, image_request, record_errors, run_requests, skipped
 from datagen.vlm.config import NOT_CONFIGURED, VlmScoreConfig, endpoint
 from datagen.vlm.crops import image_rgb, iter_image_batches, original_K, wireframe_crop
 from schemas import CandidateScoreRow, ErrorRow, rows_to_table
@@ -153,9 +153,7 @@ class VlmScorer(Scorer):
                                           crop, ScoreReply))
             index.append(k)
         results, rep = run_requests(self.ws, "vlm_score", self.endpoint, requests)
-        for name in ("requested", "sent", "from_cache", "failed", "retries"):
-            setattr(self.report, name, getattr(self.report, name) + getattr(rep, name))
-        self.report.errors += rep.errors
+        self.report.add(rep)
         out: list[dict[str, Any] | None] = [None] * len(batch)
         for k, res in zip(index, results, strict=True):
             if res.ok and res.value is not None:
@@ -168,9 +166,7 @@ def run_vlm_score(ws: Workspace, config: Config) -> TableOutcome:
     """The `vlm_score` stage's work: write ``candidate_scores`` (skipped without a scorer)."""
     scorer_name, why = resolve_scorer(config)
     if scorer_name is None:
-        ws.remove_parts("candidate_scores", PART)
-        record_errors(ws, "vlm_score", CallReport())
-        return TableOutcome(rows=0, summary={"skipped": why, "lines": [why]}, message=why)
+        return skipped(ws, "vlm_score", {"candidate_scores": PART}, why)
     cls = get_backend("scorer", scorer_name)
     scorer: Scorer = cls(backend_settings(config, cls), ws)
     scorer.setup(config)
